@@ -90,3 +90,23 @@ def test_evaluate_command_json(datasets, capsys):
     assert main(["evaluate", "--model", "ekf", "--data", str(path),
                  "--initial-soc", "1.5"]) == 2
     assert "initial_soc" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("layout", ["layout1", "layout2"])
+def test_loop_diagnostics_predict_the_closed_loop(datasets, layout):
+    from nodes.estimator.narx import loop_diagnostics
+
+    ds = datasets["test_b"]
+    model = make_estimator(layout).model
+    diag = loop_diagnostics(model, ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc,
+                            ds.sample_period_s)
+    tau = diag["loop_time_constant_s"]
+    assert 50.0 < tau < 5000.0
+    # A small fed-back error decays as exp(-t/τ): compare two closed-loop runs 0.01 apart.
+    gap = _run(layout, ds, float(ds.soc[0]) + 0.01) - _run(layout, ds)
+    k = int(round(tau / ds.sample_period_s))
+    assert gap[k] / gap[0] == pytest.approx(np.exp(-1.0), abs=0.05)
+    # Over 1800 s (several τ) the error from the true start nears the settling offset.
+    err = _run(layout, ds) - ds.soc
+    assert abs(np.mean(err[-3000:]) - diag["loop_settling_offset"]) < 0.002

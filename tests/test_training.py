@@ -170,7 +170,7 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
                header="time_s,current_A,current_true_A,voltage_V,temperature_C,soc")
     out = tmp_path / "m.json"
     rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out), "--seed", "5",
-               "--epochs", "3", "--no-progress"])
+               "--epochs", "3", "--tau-s", "800", "--no-progress"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     model = load_model(out)
@@ -181,6 +181,12 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
     assert tr["config"]["seed"] == 5 and tr["data"]["samples"] == 3000
     assert len(tr["data"]["sha256"]) == 64
     assert tr["observer"]["epochs"] <= 3
+    assert tr["config"]["tau_s"] == 800.0 and tr["config"]["band"] == 0.01
+    assert tr["command"].endswith("--tau-s 800")
+    rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out),
+               "--tau-s", "-5", "--no-progress"])
+    assert rc == 2
+    assert "tau_s must be > 0, got -5.0" in capsys.readouterr().err
 
 
 def test_train_cli_missing_data_is_one_line_error(tmp_path, capsys):

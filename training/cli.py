@@ -49,6 +49,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="fits from independent starts; the one with the best closed-loop "
                              "validation (training record and fresh temperature-augmented "
                              "copies of it) is kept (default 1)")
+    parser.add_argument("--tau-s", type=float, default=None,
+                        help="observer: time constant [s] with which a fed-back SOC error near "
+                             "the truth is pulled back (default 1000)")
+    parser.add_argument("--band", type=float, default=None,
+                        help="observer: |error| [fraction] beyond which the fast pull acts "
+                             "(default 0.01)")
+    parser.add_argument("--tau-band-s", type=float, default=None,
+                        help="observer: time constant [s] of the fast pull (default 400)")
+    parser.add_argument("--feedback-offset", type=float, default=None,
+                        help="observer: largest fed-back SOC error trained on [fraction] "
+                             "(default 0.15)")
     parser.add_argument("--augment-rc", action="store_true",
                         help="temperature-augmented copies also move the RC-branch voltage")
     parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
@@ -85,6 +96,11 @@ def run(args: argparse.Namespace) -> int:
         overrides["epochs" if args.method == "open-loop" else "observer_epochs"] = args.epochs
     if args.closed_loop_epochs is not None:
         overrides["closed_loop_epochs"] = args.closed_loop_epochs
+    observer_flags = {"tau_s": "--tau-s", "band": "--band", "tau_band_s": "--tau-band-s",
+                      "feedback_offset": "--feedback-offset"}
+    for key in observer_flags:
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
     cfg = TrainConfig(**overrides)
     data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
@@ -103,6 +119,9 @@ def run(args: argparse.Namespace) -> int:
         cmd += f" --starts {args.starts}"
     if args.augment_rc:
         cmd += " --augment-rc"
+    for key, flag in observer_flags.items():
+        if getattr(args, key) is not None:
+            cmd += f" {flag} {getattr(args, key):g}"
     model.training["command"] = cmd
     save_model(model, args.out)
     fit = model.training["train_record_closed_loop"]

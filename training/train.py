@@ -12,10 +12,14 @@ and the target off by the contracted offset ``δ − c(δ)``, with
     c(δ) = δ·dt/τ + (δ − clip(δ, ±band))·dt/τ_band.
 
 The network thus learns to pull a wrong fed-back SOC toward the truth, using V (it is the only
-evidence of δ): slowly (τ) near the truth, where V is ambiguous by the pack's RC and thermal
-effects, fast (τ_band) when the error is large. The closed loop is then a stable observer
-instead of an integrator that drifts. With temperature among the inputs, the record is extended
-by temperature-augmented copies (:mod:`training.augment`).
+evidence of δ), and the closed loop is a stable observer instead of an integrator that drifts.
+The band asks for a slow pull near the truth and a fast one far from it, but the networks
+cannot resolve it (that needs the truth to better than the band from V): what they learn is a
+pull nearly linear in δ at a least-squares average rate, ≈ 310 s for the shipped models
+(``soc-hil evaluate`` reports it). The loop then settles at the offset of the network's
+voltage-based SOC; a slower pull lets less of that offset through in a run of 1800 s but takes
+longer to recover from a wrong start (README, "accuracy against recovery"). With temperature
+among the inputs, the record is extended by temperature-augmented copies (:mod:`training.augment`).
 
 ``observer`` is the default (it gives the shipped models).
 

@@ -3,7 +3,9 @@
 Metrics as the paper defines them: MSPE = mean squared error (eq. 8), MAPE = maximum absolute
 error (eq. 9), plus RMSE and MAE; SOC as a fraction. The estimator starts from --initial-soc
 (default: the dataset's first reference SOC); with a wrong start, the time until the estimate
-is within 2 % of the reference for good is reported too.
+is within 2 % of the reference for good is reported too. For a NARX network, the closed loop
+linearised along the reference path is reported as well: the time constant with which it pulls
+an error back and the offset it settles at (see ``nodes.estimator.narx.loop_diagnostics``).
 
   soc-hil evaluate --model layout2 --data data/test_a.csv
   soc-hil evaluate --model ekf --data data/test_b.csv --initial-soc 0.7 --json
@@ -34,6 +36,7 @@ def evaluate(spec: str, data: Path, initial_soc: float | None = None,
              tolerance: float = 0.02) -> dict:
     """Metrics of estimator ``spec`` over dataset ``data`` (see the module docstring)."""
     from nodes.estimator import make_estimator, run_offline
+    from nodes.estimator.narx import NarxEstimator, loop_diagnostics
     from nodes.evaluator.metrics import recovery_time_s, soc_metrics
     from nodes.plant.datasets import load_csv
 
@@ -54,6 +57,9 @@ def evaluate(spec: str, data: Path, initial_soc: float | None = None,
         "recovery_s": rec if math.isfinite(rec) else None,
         "tolerance": tolerance,
     })
+    if isinstance(est, NarxEstimator):
+        out.update(loop_diagnostics(est.model, ds.current_A, ds.voltage_V, ds.temperature_C,
+                                    ds.soc, ds.sample_period_s))
     return out
 
 
@@ -74,4 +80,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"MAE       {100 * res['mae']:.3f} %")
     print(f"recovery  {'never' if rec is None else f'{rec:.1f} s'} "
           f"(|error| ≤ {100 * res['tolerance']:g} % for good)")
+    if "loop_time_constant_s" in res:
+        print(f"loop      time constant {res['loop_time_constant_s']:.0f} s, settles at "
+              f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)")
     return 0

@@ -35,6 +35,7 @@ __all__ = [
     "scale",
     "unscale",
     "regressors",
+    "loop_diagnostics",
     "NarxModel",
     "NarxEstimator",
 ]
@@ -265,6 +266,32 @@ class NarxModel:
     def forward_scaled(self, z: np.ndarray) -> np.ndarray:
         """Network output (scaled) for regressor rows ``z`` (n, n_regressors) → (n,)."""
         return np.tanh(z @ self.W1.T + self.b1) @ self.W2 + self.b2
+
+
+def loop_diagnostics(model: NarxModel, current_A, voltage_V, temperature_C, soc,
+                     sample_period_s: float) -> dict:
+    """The closed loop linearised along the reference path (series of shape (n,)).
+
+    Fed back the reference, the network's one-step output is
+    ``y(t) ≈ y_ref(t) + r(t) + g(t)·δ`` for a fed-back error δ (g = Σ_d ∂f/∂y(t−d)), so the
+    loop acts as an observer that pulls an error back with time constant
+    ``τ = sample_period_s / (1 − g)`` and settles at the offset ``Σr / Σ(1 − g)``:
+
+    ``loop_time_constant_s``: median τ [s]; ``loop_settling_offset``: that offset [fraction of
+    SOC], the error the estimate drifts to when the run is long against τ.
+    """
+    a = model.arch
+    xs = scale(input_series(a, current_A, voltage_V, temperature_C), model.x_min, model.x_max)
+    ys = scale(np.asarray(soc, dtype=np.float64), model.y_min, model.y_max)
+    depth = max(max(a.input_delays), max(a.output_delays))
+    z = regressors(a, xs, ys)[depth:]
+    h = np.tanh(z @ model.W1.T + model.b1)
+    n_fb = len(a.output_delays)
+    pull = 1.0 - ((1.0 - h * h) * model.W2) @ model.W1[:, -n_fb:].sum(axis=1)
+    resid = (h @ model.W2 + model.b2 - ys[depth:]) * (model.y_max - model.y_min) / 2.0
+    tau = sample_period_s / np.median(pull)
+    return {"loop_time_constant_s": float(tau) if tau > 0 else math.inf,
+            "loop_settling_offset": float(np.sum(resid) / np.sum(pull))}
 
 
 class NarxEstimator:
