@@ -60,6 +60,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feedback-offset", type=float, default=None,
                         help="observer: largest fed-back SOC error trained on [fraction] "
                              "(default 0.15)")
+    parser.add_argument("--exact-weight", type=float, default=None,
+                        help="observer: weight of the rows fed back the true SOC (default 1)")
     parser.add_argument("--augment-rc", action="store_true",
                         help="temperature-augmented copies also move the RC-branch voltage")
     parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
@@ -97,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if args.closed_loop_epochs is not None:
         overrides["closed_loop_epochs"] = args.closed_loop_epochs
     observer_flags = {"tau_s": "--tau-s", "band": "--band", "tau_band_s": "--tau-band-s",
-                      "feedback_offset": "--feedback-offset"}
+                      "feedback_offset": "--feedback-offset", "exact_weight": "--exact-weight"}
     for key in observer_flags:
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
