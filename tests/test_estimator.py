@@ -32,7 +32,7 @@ def test_shipped_models_are_accurate_closed_loop(datasets, layout, name):
     m = soc_metrics(ds.soc, _run(layout, ds))
     # targets: MAPE <= 1 %, MSPE <= 1e-5 (README table has the measured figures)
     assert m["mape"] <= 0.01, m
-    assert m["mspe"] <= 2.5e-5, m
+    assert m["mspe"] <= 1e-5, m
 
 
 @pytest.mark.timeout(120)

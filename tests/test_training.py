@@ -170,7 +170,7 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
                header="time_s,current_A,current_true_A,voltage_V,temperature_C,soc")
     out = tmp_path / "m.json"
     rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out), "--seed", "5",
-               "--epochs", "3", "--tau-s", "800", "--no-progress"])
+               "--epochs", "3", "--loop-tau-s", "200", "--no-progress"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     model = load_model(out)
@@ -180,11 +180,11 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
     tr = model.training
     assert tr["config"]["seed"] == 5 and tr["data"]["samples"] == 3000
     assert len(tr["data"]["sha256"]) == 64
-    assert tr["observer"]["epochs"] <= 3
-    assert tr["config"]["tau_s"] == 800.0 and tr["config"]["band"] == 0.01
-    assert tr["command"].endswith("--tau-s 800")
+    assert tr["voltage_soc"]["epochs"] <= 3
+    assert tr["config"]["method"] == "structured" and tr["config"]["loop_tau_s"] == 200.0
+    assert tr["command"].endswith("--loop-tau-s 200")
     rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out),
-               "--tau-s", "-5", "--no-progress"])
+               "--tau-s", "-5", "--method", "observer", "--no-progress"])
     assert rc == 2
     assert "tau_s must be > 0, got -5.0" in capsys.readouterr().err
 
@@ -196,3 +196,89 @@ def test_train_cli_missing_data_is_one_line_error(tmp_path, capsys):
                "--out", str(tmp_path / "m.json")])
     assert rc == 2
     assert "training data not found" in capsys.readouterr().err
+
+
+def test_structured_network_is_coulomb_count_plus_weighted_voltage_soc():
+    from training.narx_torch import forward
+    from training.train import structured_theta
+
+    arch = layout_architecture(2, temperature=True)
+    rng = np.random.default_rng(0)
+    r_in = arch.n_regressors - len(arch.output_delays)
+    theta_v = nguyen_widrow(arch.hidden - 1, r_in, rng)
+    k, (a, b) = 0.1 / 300.0, (-3e-4, 2e-5)
+    theta = structured_theta(arch, theta_v, k, (a, b), 1e-4)
+    z = rng.uniform(-1.0, 1.0, (500, arch.n_regressors))
+    f = forward(torch.from_numpy(theta), torch.from_numpy(z), arch.hidden).numpy()
+    s = forward(torch.from_numpy(theta_v), torch.from_numpy(z[:, :r_in]), arch.hidden - 1).numpy()
+    col = arch.inputs.index("current_A") * len(arch.input_delays)
+    y1 = z[:, r_in + arch.output_delays.index(1)]
+    expect = (1.0 - k) * y1 + a * z[:, col] + b + k * s
+    assert np.max(np.abs(f - expect)) < 1e-8
+    assert np.max(np.abs(f - expect)) > 0.0  # the tanh pair is not exact, just close
+
+
+def test_loop_filtered_jacobian_matches_finite_differences():
+    from training.train import loop_filter
+
+    rng = np.random.default_rng(1)
+    z = torch.from_numpy(rng.uniform(-1.0, 1.0, (400, 3)))
+    y = np.sin(np.linspace(0.0, 3.0, 400))
+    th = nguyen_widrow(4, 3, rng)
+    k = 0.02
+
+    def res(t):
+        from training.narx_torch import forward
+        with torch.no_grad():
+            return loop_filter(forward(torch.from_numpy(t), z, 4).numpy() - y, k)
+
+    jac = loop_filter(jacobian_analytic(torch.from_numpy(th), z, 4).numpy(), k)
+    step = 1e-6 * rng.normal(size=th.size)
+    assert np.allclose(res(th + step) - res(th), jac @ step, rtol=1e-4, atol=1e-12)
+
+
+@pytest.mark.timeout(100)
+def test_structured_training_gives_the_asked_loop_time_constant():
+    from nodes.estimator.narx import loop_diagnostics
+
+    t, rec = _small_record(6000, seed=2)
+    cfg = TrainConfig(seed=1, loop_tau_s=150.0, voltage_epochs=20, filtered_epochs=5,
+                      replay_copies=2, replay_checks=1, replay_samples=800, progress=False)
+    arch = layout_architecture(1, temperature=True)
+    m1 = train_narx(arch, t, rec, cfg)
+    m2 = train_narx(arch, t, rec, cfg)
+    assert np.array_equal(m1.W1, m2.W1) and m1.b2 == m2.b2
+    tr = m1.training
+    assert tr["coulomb"]["loop_tau_s"] == 150.0 and tr["voltage_soc"]["epochs"] >= 1
+    diag = loop_diagnostics(m1, rec.current_A, rec.voltage_V, rec.temperature_C, rec.soc, 0.1)
+    assert diag["loop_time_constant_s"] == pytest.approx(150.0, rel=0.01)
+    # the coulomb coefficient says the capacity: Δsoc per A·s, about 1 / (25 Ah · 3600 s/h)
+    a_scaled = tr["coulomb"]["a"]
+    i_span = m1.x_max[0] - m1.x_min[0]
+    soc_per_As = -a_scaled * (m1.y_max - m1.y_min) / i_span / 0.1
+    assert soc_per_As * 3600.0 * 25.0 == pytest.approx(1.0, rel=0.02)
+
+
+def test_replay_copies_are_the_pack_model_from_other_states():
+    from nodes.plant.pack import PackModel, default_pack_params
+    from training.augment import replay_copies
+
+    _, rec = _small_record(6000, seed=3)
+    out = replay_copies(rec.current_true_A, rec.current_A, 3, np.random.default_rng(5),
+                        chunk_samples=2000, soc_range=(0.3, 0.9))
+    again = replay_copies(rec.current_true_A, rec.current_A, 3, np.random.default_rng(5),
+                          chunk_samples=2000, soc_range=(0.3, 0.9))
+    assert all(np.array_equal(x[1], y[1]) for x, y in zip(out, again, strict=True))
+    for cur_meas, v, temp, soc in out:
+        assert cur_meas.shape == v.shape == temp.shape == soc.shape == (2000,)
+        assert soc.min() >= 0.3 and soc.max() <= 0.9
+        # the measured chunk belongs to the record, and the pack replays its true current
+        k0 = int(np.flatnonzero(rec.current_A == cur_meas[0])[0])
+        true = rec.current_true_A[k0 : k0 + 2000]
+        soc0 = float(soc[0] + true[0] * 0.1 / (25.0 * 3600.0))
+        sim = PackModel(default_pack_params(), soc0, float(temp[0])).simulate(true, 0.1)
+        assert np.allclose(sim["soc"], soc, atol=1e-9)
+        assert np.allclose(sim["voltage_V"][100:], v[100:], atol=0.05)
+    assert len({round(float(o[3][0]), 6) for o in out}) == 3
+    with pytest.raises(ValueError, match="too short"):
+        replay_copies(rec.current_true_A[:10], rec.current_A[:10], 1, np.random.default_rng(0))

@@ -11,13 +11,17 @@ pack's OCV(SOC, T) and R0(SOC, T) tables say that shift does::
 
 (ΔT piecewise constant over blocks, low-pass filtered with the thermal time constant; the RC
 branch is left as recorded). Current, SOC and their sensor errors are unchanged.
+
+:func:`replay_copies` goes further: it replays chunks of the recorded true current through the
+pack model itself from other initial SOC and temperature, so the same current pattern is seen at
+several states of charge, with consistent RC and thermal response.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["temperature_copies"]
+__all__ = ["temperature_copies", "replay_copies"]
 
 
 def temperature_copies(
@@ -78,4 +82,57 @@ def temperature_copies(
         if rc:
             v2 = v2 - (v_rc(t2) - rc0)
         out.append((v2, t2))
+    return out
+
+
+def replay_copies(
+    current_true_A,
+    current_A,
+    n_copies: int,
+    rng: np.random.Generator,
+    chunk_samples: int = 12000,
+    soc_range: tuple[float, float] = (0.25, 0.85),
+    temperature_C0: tuple[float, float] = (25.0, 40.0),
+    ambient_C: float = 25.0,
+    dt_s: float = 0.1,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Chunks of the recorded current replayed through the pack from other initial states.
+
+    Returns ``n_copies`` tuples ``(current_A, voltage_V, temperature_C, soc)`` of shape
+    (chunk_samples,) (at most half the record): the sensor reading of a random chunk, and the
+    pack's response to its true current from a random initial SOC (the chunk stays inside
+    ``soc_range``) and cell temperature (uniform in ``temperature_C0`` [°C]); chunks that hit a
+    pack limit are drawn again.
+    """
+    from nodes.plant.pack import PackModel, default_pack_params
+
+    params = default_pack_params()
+    cur = np.asarray(current_true_A, dtype=np.float64)
+    meas = np.asarray(current_A, dtype=np.float64)
+    n = cur.size
+    chunk_samples = min(chunk_samples, n // 2)
+    if chunk_samples < 10:
+        raise ValueError(f"record of {n} samples too short to replay chunks of it")
+    q = params.capacity_Ah * 3600.0
+    out = []
+    tries = 0
+    while len(out) < n_copies:
+        tries += 1
+        if tries > 50 * max(n_copies, 1):
+            raise ValueError(f"no chunk of {chunk_samples} samples of the record stays inside "
+                             f"the SOC range {soc_range}: use shorter chunks")
+        k0 = int(rng.integers(0, n - chunk_samples))
+        c = cur[k0 : k0 + chunk_samples]
+        dsoc = -np.cumsum(c) * dt_s / q
+        lo = soc_range[0] - dsoc.min()
+        hi = soc_range[1] - max(dsoc.max(), 0.0)
+        if hi <= lo:
+            continue
+        soc0 = float(rng.uniform(lo, hi))
+        t0 = float(rng.uniform(*temperature_C0))
+        sim = PackModel(params, soc0, t0, ambient_C).simulate(c, dt_s)
+        if sim["flags"].any():
+            continue
+        out.append((meas[k0 : k0 + chunk_samples].copy(), sim["voltage_V"], sim["temperature_C"],
+                    sim["soc"]))
     return out

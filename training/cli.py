@@ -33,16 +33,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="training dataset CSV (default: data/train.csv)")
     parser.add_argument("--out", type=Path, required=True, help="artifact to write (.json)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--method", choices=("open-loop", "observer", "closed-loop"),
-                        default="observer",
-                        help="open-loop: the paper's teacher forcing; observer (default): "
-                             "matched feedback perturbation; closed-loop: observer + LM on "
-                             "closed-loop windows")
+    parser.add_argument("--method", choices=("structured", "open-loop", "observer", "closed-loop"),
+                        default="structured",
+                        help="structured (default): a coulomb-count neuron plus a voltage-based "
+                             "SOC fitted by LM, pulling with --loop-tau-s; open-loop: the paper's "
+                             "teacher forcing; observer: matched feedback perturbation; "
+                             "closed-loop: observer + LM on closed-loop windows")
     parser.add_argument("--no-temperature", action="store_true",
                         help="inputs as in the paper (I, V) without the cell temperature")
     parser.add_argument("--hidden", type=int, default=None, help="hidden neurons (layout default)")
     parser.add_argument("--epochs", type=int, default=None,
-                        help="LM epoch limit (open-loop: 3000, observer: 300)")
+                        help="LM epoch limit (open-loop: 3000; observer and structured's "
+                             "pointwise stage: 300)")
+    parser.add_argument("--loop-tau-s", type=float, default=None,
+                        help="structured: time constant [s] with which the loop pulls an error "
+                             "back (default 300; recovery from 0.1 off takes about 1.6×)")
     parser.add_argument("--closed-loop-epochs", type=int, default=None,
                         help="LM epoch limit of the closed-loop stage (default 30)")
     parser.add_argument("--starts", type=int, default=1,
@@ -62,6 +67,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(default 0.15)")
     parser.add_argument("--exact-weight", type=float, default=None,
                         help="observer: weight of the rows fed back the true SOC (default 1)")
+    parser.add_argument("--replay", type=int, default=None,
+                        help="extra training records: chunks of the training current replayed "
+                             "through the pack model from other initial SOC and temperature")
+    parser.add_argument("--replay-checks", type=int, default=None,
+                        help="structured: fresh replayed chunks in the early stopping")
     parser.add_argument("--augment-rc", action="store_true",
                         help="temperature-augmented copies also move the RC-branch voltage")
     parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
@@ -95,14 +105,18 @@ def run(args: argparse.Namespace) -> int:
                        "progress": not args.no_progress, "starts": args.starts,
                        "max_attempts": max(3, args.starts), "augment_rc": args.augment_rc}
     if args.epochs is not None:
-        overrides["epochs" if args.method == "open-loop" else "observer_epochs"] = args.epochs
+        overrides[{"open-loop": "epochs", "structured": "voltage_epochs"}.get(
+            args.method, "observer_epochs")] = args.epochs
     if args.closed_loop_epochs is not None:
         overrides["closed_loop_epochs"] = args.closed_loop_epochs
-    observer_flags = {"tau_s": "--tau-s", "band": "--band", "tau_band_s": "--tau-band-s",
-                      "feedback_offset": "--feedback-offset", "exact_weight": "--exact-weight"}
+    observer_flags = {"loop_tau_s": "--loop-tau-s", "tau_s": "--tau-s", "band": "--band",
+                      "tau_band_s": "--tau-band-s", "feedback_offset": "--feedback-offset",
+                      "exact_weight": "--exact-weight", "replay_copies": "--replay",
+                      "replay_checks": "--replay-checks"}
+    dest = {"replay_copies": "replay"}
     for key in observer_flags:
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
+        if getattr(args, dest.get(key, key)) is not None:
+            overrides[key] = getattr(args, dest.get(key, key))
     cfg = TrainConfig(**overrides)
     data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
@@ -113,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs
     cmd = f"soc-hil train --layout {args.layout} --data {args.data.name} --seed {args.seed}"
-    if args.method != "observer":
+    if args.method != "structured":
         cmd += f" --method {args.method}"
     if args.no_temperature:
         cmd += " --no-temperature"
@@ -122,8 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if args.augment_rc:
         cmd += " --augment-rc"
     for key, flag in observer_flags.items():
-        if getattr(args, key) is not None:
-            cmd += f" {flag} {getattr(args, key):g}"
+        if getattr(args, dest.get(key, key)) is not None:
+            cmd += f" {flag} {getattr(args, dest.get(key, key)):g}"
     model.training["command"] = cmd
     save_model(model, args.out)
     fit = model.training["train_record_closed_loop"]

@@ -21,7 +21,22 @@ voltage-based SOC; a slower pull lets less of that offset through in a run of 18
 longer to recover from a wrong start (README, "accuracy against recovery"). With temperature
 among the inputs, the record is extended by temperature-augmented copies (:mod:`training.augment`).
 
-``observer`` is the default (it gives the shipped models).
+``structured`` (the default; it gives the shipped models) — the observer built into the
+network's structure instead of asked of it. One hidden neuron, in its linear range, carries the
+coulomb count: its input is ``(1 − k)·SOC(t−1) + a·I(t) + b`` (a, b fitted to the training
+record by least squares; they say the capacity), its output weight undoes its small input
+weight. The other neurons form a voltage-based SOC estimate ``s(x)`` from the inputs, weighted
+``k = dt/τ`` (τ = ``loop_tau_s``) at the output, so the closed loop is exactly
+
+    SOC(t) = SOC(t−1) − coulomb step + k·(s(x(t)) − SOC(t−1))
+
+a linear observer that pulls an error back with time constant τ and settles at the low-frequency
+error of ``s``. ``s`` is fitted by LM (trainlm) twice: pointwise to the reference SOC, then on
+what the loop passes, the reference error of ``s`` filtered by the loop's first-order low-pass
+(exact Jacobian: the filtered Jacobian), early-stopped on fresh augmented records. Besides the
+temperature copies, ``s`` learns from chunks of the training current replayed through the pack
+model from other initial SOC and temperature (:func:`training.augment.replay_copies`), so that it
+sees each current pattern at several states of charge.
 
 ``closed-loop`` — ``observer``, then LM on closed-loop (parallel) residuals: the network
 runs on its own output over windows of the records, half of them started from a SOC off by up
@@ -40,6 +55,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+from scipy.signal import lfilter
 
 from nodes.estimator.base import sample_dt_s
 from nodes.estimator.narx import (
@@ -51,7 +67,7 @@ from nodes.estimator.narx import (
     unscale,
 )
 from nodes.evaluator.metrics import soc_metrics
-from training.augment import temperature_copies
+from training.augment import replay_copies, temperature_copies
 from training.closed_loop import Windows, closed_loop, make_windows
 from training.lm import LMConfig, levenberg_marquardt
 from training.narx_torch import flatten, forward, jacobian_analytic, jacobian_torch, nguyen_widrow
@@ -60,7 +76,7 @@ __all__ = ["TrainConfig", "Record", "train_narx", "run_closed_loop", "file_sha25
 
 log = logging.getLogger(__name__)
 
-METHODS = ("open-loop", "observer", "closed-loop")
+METHODS = ("structured", "open-loop", "observer", "closed-loop")
 
 
 @dataclass(frozen=True)
@@ -68,7 +84,7 @@ class TrainConfig:
     """Training settings; the defaults reproduce the shipped models."""
 
     seed: int = 0
-    method: str = "observer"
+    method: str = "structured"
     epochs: int = 3000  # LM epoch limit of the open-loop (paper) method
     warm_start_epochs: int = 0  # observer: open-loop LM epochs before the observer stage
     observer_epochs: int = 300  # LM epoch limit of the observer stage
@@ -92,6 +108,14 @@ class TrainConfig:
     max_attempts: int = 3  # total fits at most, more than ``starts`` while the best fit is poor
     accept_mape: float = 0.02  # closed-loop MAPE on the training record that ends the retries
     jacobian: str = "analytic"  # teacher-forced Jacobian: "analytic" or "torch" (torch.func)
+    loop_tau_s: float = 300.0  # structured: time constant of the loop's pull [s]
+    voltage_epochs: int = 300  # structured: LM epochs of the pointwise voltage-based SOC fit
+    filtered_epochs: int = 100  # structured: LM epochs on the loop-filtered error
+    filter_stride: int = 10  # structured: score every k-th sample of the filtered error
+    coulomb_input_gain: float = 1e-4  # structured: input weight of the coulomb neuron
+    replay_copies: int = 6  # structured: chunks of the current replayed through the pack
+    replay_samples: int = 12000  # structured: length of a replayed chunk [samples]
+    replay_checks: int = 3  # structured: fresh replayed chunks in the early stopping
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -99,16 +123,20 @@ class TrainConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.jacobian not in ("analytic", "torch"):
             raise ValueError(f"jacobian must be 'analytic' or 'torch', got {self.jacobian!r}")
-        for name in ("epochs", "observer_epochs", "closed_loop_epochs", "temperature_copies"):
+        for name in ("epochs", "observer_epochs", "closed_loop_epochs", "temperature_copies",
+                     "voltage_epochs", "filtered_epochs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
-        for name in ("row_stride", "score_stride"):
+        for name in ("replay_copies", "replay_checks"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
+        for name in ("row_stride", "score_stride", "filter_stride", "replay_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)!r}")
         for name in ("feedback_offset", "perturbation", "band"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)!r}")
-        for name in ("tau_s", "tau_band_s", "offset_power"):
+        for name in ("tau_s", "tau_band_s", "offset_power", "loop_tau_s", "coulomb_input_gain"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.starts < 1:
@@ -281,9 +309,106 @@ def _lm_closed_loop(arch, recs: list[_Scaled], theta, cfg: TrainConfig, rng, per
     return lm.theta, info
 
 
+def coulomb_fit(arch, rec: _Scaled) -> tuple[float, float]:
+    """Least-squares ``(a, b)`` of the scaled SOC step ``y(t) − y(t−1) ≈ a·I(t) + b``."""
+    col = arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
+    i_s = regressors(arch, rec.xs, rec.ys)[1:, col]
+    a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), np.diff(rec.ys),
+                           rcond=None)[0]
+    return float(a), float(b)
+
+
+def loop_filter(x: np.ndarray, k: float) -> np.ndarray:
+    """The structured loop's error response: e(t) = (1 − k)·e(t−1) + k·x(t), along axis 0."""
+    return lfilter([k], [1.0, -(1.0 - k)], x, axis=0)
+
+
+def structured_theta(arch, theta_v: np.ndarray, k: float, coulomb: tuple[float, float],
+                     gain: float) -> np.ndarray:
+    """Flat θ of the structured network from the voltage-based SOC's θ (``hidden − 1`` neurons).
+
+    Neuron ``hidden − 1`` carries ``(1 − k)·y(t−1) + a·I(t) + b`` through tanh at input weight
+    ``gain`` (error ≈ gain²·u³/3, below 1e-8 for gain 1e-4); the others are ``s``, weighted k.
+    """
+    h_v, r = arch.hidden - 1, arch.n_regressors
+    r_in = r - len(arch.output_delays)
+    i = h_v * r_in
+    W1 = np.zeros((arch.hidden, r))
+    b1 = np.zeros(arch.hidden)
+    W2 = np.zeros(arch.hidden)
+    W1[:h_v, :r_in] = theta_v[:i].reshape(h_v, r_in)
+    b1[:h_v] = theta_v[i : i + h_v]
+    W2[:h_v] = k * theta_v[i + h_v : i + 2 * h_v]
+    col = arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
+    a, b = coulomb
+    W1[h_v, col] = gain * a
+    W1[h_v, r_in + arch.output_delays.index(1)] = gain * (1.0 - k)
+    b1[h_v] = gain * b
+    W2[h_v] = 1.0 / gain
+    return flatten(W1, b1, W2, k * float(theta_v[-1]))
+
+
+def _fit_structured(arch, recs: list[_Scaled], val_recs: list[_Scaled], cfg: TrainConfig, rng,
+                    period: float, report: dict) -> np.ndarray:
+    if "current_A" not in arch.inputs or 0 not in arch.input_delays or 1 not in arch.output_delays:
+        raise ValueError("the structured method needs current_A at delay 0 and SOC(t-1) fed back")
+    if arch.hidden < 2:
+        raise ValueError("the structured method needs ≥ 2 hidden neurons")
+    r_in = arch.n_regressors - len(arch.output_delays)
+    depth = max(max(arch.input_delays), max(arch.output_delays))
+    arch_v = dataclasses.replace(arch, hidden=arch.hidden - 1)
+    name = f"layout{arch.layout}"
+    z_recs = [np.ascontiguousarray(regressors(arch, r.xs, r.ys)[depth:, :r_in]) for r in recs]
+    y_recs = [r.ys[depth:] for r in recs]
+    z_all = np.concatenate([z[:: cfg.row_stride] for z in z_recs])
+    t_all = np.concatenate([y[:: cfg.row_stride] for y in y_recs])
+    theta_v = nguyen_widrow(arch_v.hidden, r_in, rng)
+    theta_v, report["voltage_soc"] = _lm_teacher(arch_v, z_all, t_all, np.ones(t_all.size),
+                                                 theta_v, cfg.voltage_epochs, cfg, rng,
+                                                 f"{name} voltage-based SOC LM")
+    k = period / cfg.loop_tau_s
+    if cfg.filtered_epochs:
+        hid = arch_v.hidden
+        z_t = [torch.from_numpy(z) for z in z_recs]
+        z_v = [torch.from_numpy(np.ascontiguousarray(regressors(arch, r.xs, r.ys)[depth:, :r_in]))
+               for r in val_recs]
+        y_v = [r.ys[depth:] for r in val_recs]
+        step = cfg.filter_stride
+
+        def out(theta, z):
+            with torch.no_grad():
+                return forward(torch.from_numpy(theta), z, hid).numpy()
+
+        def res(theta, zs=z_t, ys=y_recs):
+            return np.concatenate([loop_filter(out(theta, z) - y, k)[::step]
+                                   for z, y in zip(zs, ys, strict=True)])
+
+        def res_jac(theta):
+            th = torch.from_numpy(theta)
+            jac = np.concatenate([loop_filter(jacobian_analytic(th, z, hid).numpy(), k)[::step]
+                                  for z in z_t])
+            return res(theta), jac
+
+        def val(theta):
+            return float(np.mean(res(theta, z_v, y_v) ** 2))
+
+        lm = levenberg_marquardt(theta_v, res_jac, res, val,
+                                 LMConfig(epochs=cfg.filtered_epochs, progress=cfg.progress,
+                                          desc=f"{name} loop-filtered LM"))
+        theta_v = lm.theta
+        report["loop_filtered"] = {"rows": int(res(theta_v).size), "epochs": lm.epochs,
+                                   "stop": lm.stop_reason, "best_epoch": lm.best_epoch,
+                                   "train_mse": lm.train_mse, "val_mse": lm.val_mse}
+    coulomb = coulomb_fit(arch, recs[0])
+    report["coulomb"] = {"a": coulomb[0], "b": coulomb[1], "loop_tau_s": cfg.loop_tau_s}
+    return structured_theta(arch, theta_v, k, coulomb, cfg.coulomb_input_gain)
+
+
 def _fit(arch, recs, cfg: TrainConfig, rng, period: float, y_span: float,
-         report: dict) -> np.ndarray:
+         report: dict, val_recs: list | None = None) -> np.ndarray:
     """One training run of the configured method from a Nguyen–Widrow start; flat θ."""
+    if cfg.method == "structured":
+        return _fit_structured(arch, recs, val_recs or recs[:1], cfg, rng, period, report)
     theta0 = nguyen_widrow(arch.hidden, arch.n_regressors, rng)
     name = f"layout{arch.layout}"
     if cfg.method == "open-loop":
@@ -331,6 +456,25 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
             recs.append(_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys))
     # Validation of whole fits (which start is kept): closed loop over the training record and
     # over fresh temperature-augmented copies of it (shifts not trained on), from the true SOC.
+    if cfg.replay_copies and cfg.method == "structured":
+        cur_true = record.current_true_A if record.current_true_A is not None else record.current_A
+        for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, cfg.replay_copies, rng,
+                                            cfg.replay_samples, (y_min, y_max), dt_s=period):
+            recs.append(_Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max)))
+    val_recs = []
+    if cfg.method == "structured":
+        # early stopping of the loop-filtered fit: a copy neither trained on nor used in checks
+        copies = temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C, 1,
+                                    np.random.default_rng([cfg.seed, 3000]), rc=cfg.augment_rc,
+                                    dt_s=period) if n_copies else []
+        val_recs = [_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys)
+                    for v2, t2 in copies]
+        if cfg.replay_checks:
+            for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, cfg.replay_checks,
+                                                np.random.default_rng([cfg.seed, 4000]),
+                                                cfg.replay_samples, (y_min, y_max), dt_s=period):
+                val_recs.append(_Scaled(arch, (x_min, x_max), c2, v2, t2,
+                                        scale(s2, y_min, y_max)))
     checks = [(record.voltage_V, record.temperature_C)]
     if n_copies and cfg.select_copies:
         checks += temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
@@ -344,7 +488,7 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         # attempt 0 continues the seed's stream; another start gets its own seeded stream
         rng_a = rng if attempt == 0 else np.random.default_rng([cfg.seed, attempt])
         report: dict = {}
-        theta = _fit(arch, recs, cfg, rng_a, period, y_max - y_min, report)
+        theta = _fit(arch, recs, cfg, rng_a, period, y_max - y_min, report, val_recs)
         h, r = arch.hidden, arch.n_regressors
         i = h * r
         model = NarxModel(arch=arch, x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max,
