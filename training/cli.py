@@ -67,6 +67,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(default 0.15)")
     parser.add_argument("--exact-weight", type=float, default=None,
                         help="observer: weight of the rows fed back the true SOC (default 1)")
+    parser.add_argument("--filtered-epochs", type=int, default=None,
+                        help="structured: LM epochs on the loop-filtered error (default 100; "
+                             "0 keeps the pointwise fit)")
     parser.add_argument("--replay", type=int, default=None,
                         help="extra training records: chunks of the training current replayed "
                              "through the pack model from other initial SOC and temperature")
@@ -112,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     observer_flags = {"loop_tau_s": "--loop-tau-s", "tau_s": "--tau-s", "band": "--band",
                       "tau_band_s": "--tau-band-s", "feedback_offset": "--feedback-offset",
                       "exact_weight": "--exact-weight", "replay_copies": "--replay",
-                      "replay_checks": "--replay-checks"}
+                      "replay_checks": "--replay-checks", "filtered_epochs": "--filtered-epochs"}
     dest = {"replay_copies": "replay"}
     for key in observer_flags:
         if getattr(args, dest.get(key, key)) is not None:

@@ -18,6 +18,7 @@ Ctrl-C/SIGTERM, finishing the recordings and the summary with everything it has.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import math
@@ -47,6 +48,9 @@ log = logging.getLogger(__name__)
 END_GRACE_S = 2.0
 #: samples are recorded once their reference is this old (time for the estimate to arrive)
 RECORD_LAG_S = 0.3
+#: how long, and how many, samples that arrive before their run's start are held for it
+EARLY_S = 2.0
+EARLY_MAX = 4096
 
 
 class ModelResolver:
@@ -101,7 +105,14 @@ class RunState:
 
 
 class Collector:
-    """Pure bookkeeping of the evaluator (no network): decoded messages in, runs out."""
+    """Pure bookkeeping of the evaluator (no network): decoded messages in, runs out.
+
+    Samples carry no run id, and a run's first estimates (plant → estimator → evaluator) can be
+    handled before its ``start`` (plant → evaluator, another link), most of all while the
+    evaluator is busy finishing the previous run. A sample with no open run to go to, or one
+    the ended current run already has, is held for up to :data:`EARLY_S` and given to the run
+    that starts next; only then is it counted as an orphan.
+    """
 
     def __init__(self) -> None:
         self._decoders = {cls: Decoder(cls) for cls in (Reference, Measurement, Estimate,
@@ -110,15 +121,7 @@ class Collector:
         self.current: RunState | None = None
         self.finished: list[RunState] = []
         self.orphans = 0  # samples that arrived outside any run
-
-    def _slot(self, state: RunState | None, seq: int) -> bool:
-        if state is None:
-            self.orphans += 1
-            return False
-        if seq >= state.samples:
-            state.out_of_range += 1
-            return False
-        return True
+        self._early: collections.deque = collections.deque(maxlen=EARLY_MAX)
 
     def on_run(self, payload: bytes, now_s: float) -> None:
         msg = self._decoders[RunControl].decode(payload)
@@ -133,41 +136,67 @@ class Collector:
                 self.current = RunState(msg.run_id, msg.dataset, msg.samples,
                                         msg.sample_period_s, msg.initial_soc, now_s)
                 log.info("run %s started: %s, %d samples", msg.run_id, msg.dataset, msg.samples)
+                early, self._early = self._early, collections.deque(maxlen=EARLY_MAX)
+                for apply, m, t in early:
+                    if now_s - t <= EARLY_S and m.seq < msg.samples:
+                        apply(self.current, m, t)
+                    else:
+                        self.orphans += 1
             elif cur is not None and cur.run_id == msg.run_id and cur.ended_s is None:
                 cur.ended_s = now_s
+
+    def _route(self, apply, filled: str, msg, now_s: float) -> None:
+        """Apply ``msg`` to the current run, or hold it for the next (see the class doc)."""
+        st = self.current
+        if st is None or (st.ended_s is not None and msg.seq < st.samples
+                          and not math.isnan(st[filled][msg.seq])):
+            if len(self._early) == self._early.maxlen:
+                self.orphans += 1
+            self._early.append((apply, msg, now_s))
+            return
+        if msg.seq >= st.samples:
+            st.out_of_range += 1
+            return
+        apply(st, msg, now_s)
+
+    @staticmethod
+    def _reference(st: RunState, msg: Reference, now_s: float) -> None:
+        if math.isnan(st["ref_arrival_s"][msg.seq]):
+            st["ref_soc"][msg.seq] = msg.soc
+            st["ref_current_true_A"][msg.seq] = msg.current_true_A
+            st["ref_arrival_s"][msg.seq] = now_s
+
+    @staticmethod
+    def _measurement(st: RunState, msg: Measurement, now_s: float) -> None:
+        st["time_s"][msg.seq] = msg.time_s
+        st["current_A"][msg.seq] = msg.current_A
+        st["voltage_V"][msg.seq] = msg.voltage_V
+        st["temperature_C"][msg.seq] = msg.temperature_C
+
+    @staticmethod
+    def _estimate(st: RunState, msg: Estimate, now_s: float) -> None:
+        if not math.isnan(st["est_arrival_s"][msg.seq]):
+            st.duplicates += 1
+            return
+        st.model_id = st.model_id or msg.model
+        st["est_soc"][msg.seq] = msg.soc
+        st["est_arrival_s"][msg.seq] = now_s
+        st["compute_us"][msg.seq] = msg.compute_us
 
     def on_reference(self, payload: bytes, now_s: float) -> None:
         msg = self._decoders[Reference].decode(payload)
         with self._lock:
-            st = self.current
-            if self._slot(st, msg.seq) and math.isnan(st["ref_arrival_s"][msg.seq]):
-                st["ref_soc"][msg.seq] = msg.soc
-                st["ref_current_true_A"][msg.seq] = msg.current_true_A
-                st["ref_arrival_s"][msg.seq] = now_s
+            self._route(self._reference, "ref_arrival_s", msg, now_s)
 
     def on_measurement(self, payload: bytes, now_s: float) -> None:
         msg = self._decoders[Measurement].decode(payload)
         with self._lock:
-            st = self.current
-            if self._slot(st, msg.seq):
-                st["time_s"][msg.seq] = msg.time_s
-                st["current_A"][msg.seq] = msg.current_A
-                st["voltage_V"][msg.seq] = msg.voltage_V
-                st["temperature_C"][msg.seq] = msg.temperature_C
+            self._route(self._measurement, "time_s", msg, now_s)
 
     def on_estimate(self, payload: bytes, now_s: float) -> None:
         msg = self._decoders[Estimate].decode(payload)
         with self._lock:
-            st = self.current
-            if not self._slot(st, msg.seq):
-                return
-            if not math.isnan(st["est_arrival_s"][msg.seq]):
-                st.duplicates += 1
-                return
-            st.model_id = st.model_id or msg.model
-            st["est_soc"][msg.seq] = msg.soc
-            st["est_arrival_s"][msg.seq] = now_s
-            st["compute_us"][msg.seq] = msg.compute_us
+            self._route(self._estimate, "est_arrival_s", msg, now_s)
 
     def take_finished(self, now_s: float, stopping: bool) -> list[RunState]:
         """Runs that are complete: ended and every estimate in (or the grace time passed)."""
