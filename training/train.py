@@ -15,7 +15,7 @@ The network thus learns to pull a wrong fed-back SOC toward the truth, using V (
 evidence of δ), and the closed loop is a stable observer instead of an integrator that drifts.
 The band asks for a slow pull near the truth and a fast one far from it, but the networks
 cannot resolve it (that needs the truth to better than the band from V): what they learn is a
-pull nearly linear in δ at a least-squares average rate, ≈ 310 s for the shipped models
+pull nearly linear in δ at a least-squares average rate, ≈ 310 s with the defaults
 (``soc-hil evaluate`` reports it). The loop then settles at the offset of the network's
 voltage-based SOC; a slower pull lets less of that offset through in a run of 1800 s but takes
 longer to recover from a wrong start (README, "accuracy against recovery"). With temperature
@@ -449,15 +449,14 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
                     record.temperature_C, ys)]
     uses_temp = "temperature_C" in arch.inputs
     n_copies = cfg.temperature_copies if (uses_temp and cfg.method != "open-loop") else 0
+    cur_true = record.current_true_A if record.current_true_A is not None else record.current_A
     if n_copies:
-        cur_true = record.current_true_A if record.current_true_A is not None else record.current_A
         for v2, t2 in temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
                                          n_copies, rng, rc=cfg.augment_rc, dt_s=period):
             recs.append(_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys))
     # Validation of whole fits (which start is kept): closed loop over the training record and
     # over fresh temperature-augmented copies of it (shifts not trained on), from the true SOC.
     if cfg.replay_copies and cfg.method == "structured":
-        cur_true = record.current_true_A if record.current_true_A is not None else record.current_A
         for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, cfg.replay_copies, rng,
                                             cfg.replay_samples, (y_min, y_max), dt_s=period):
             recs.append(_Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max)))
