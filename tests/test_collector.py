@@ -1,6 +1,7 @@
 """The evaluator's bookkeeping: samples that arrive before their run's start are not lost."""
 
 import numpy as np
+import pytest
 
 from codec.messages import Estimate, Reference, RunControl, encode
 from nodes.evaluator.peer import EARLY_S, Collector
@@ -53,3 +54,10 @@ def test_stale_or_out_of_range_early_samples_are_orphans():
     _est(c, 2, 5.1)
     _est(c, 2, 5.2)
     assert c.current.duplicates == 1
+
+
+def test_latency_is_never_negative_and_missing_stays_missing():
+    from nodes.evaluator.peer import latency_of
+
+    lat = latency_of(np.array([1.0005, 2.0, np.nan]), np.array([1.0, 2.0001, 3.0]))
+    assert lat[0] == pytest.approx(0.5) and lat[1] == 0.0 and np.isnan(lat[2])

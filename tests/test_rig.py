@@ -80,7 +80,8 @@ def check_lossless(summary, run, model="coulomb"):
     for key in ("mspe", "mape", "rmse", "mae"):
         assert hil[key] == pytest.approx(expected[key], rel=1e-12)
         assert sim[key] == pytest.approx(expected[key], rel=1e-12)
-    assert hil["latency_ms"]["p50"] > 0
+    lat = hil["latency_ms"]
+    assert 0 <= lat["p50"] <= lat["max"] and lat["max"] > 0
 
 
 @pytest.mark.timeout(60)

@@ -5,7 +5,8 @@ run (framed by the plant's ``run`` start/end messages) it
 
 - joins each HIL estimate to the reference of the same ``seq`` and counts what was received,
   lost, duplicated and late (latency = estimate arrival - reference arrival on this host's clock,
-  so no clock sync between hosts is needed; late = latency over one sample period);
+  so no clock sync between hosts is needed, and 0 when the estimate was read first; late =
+  latency over one sample period);
 - runs the same estimator offline over the measurements it received ("simulation") and checks
   whether every HIL estimate equals it bit for bit;
 - writes a rerun recording (``<layout>_<dataset>.rrd``) live, in batches, and appends a "sim" and
@@ -219,6 +220,16 @@ class Collector:
             return slice(st.recorded, upto)
 
 
+def latency_of(est_arrival_s: np.ndarray, ref_arrival_s: np.ndarray) -> np.ndarray:
+    """Latency [ms] per sample: estimate arrival − reference arrival, at least 0 (NaN if either
+    is missing). A negative difference only means that both were waiting when the evaluator
+    read them and it read the estimate first (the UDP receiver serves lockstep answers first):
+    the latency was below what it can resolve.
+    """
+    with np.errstate(invalid="ignore"):
+        return np.maximum((est_arrival_s - ref_arrival_s) * 1e3, 0.0)
+
+
 def score_run(st: RunState, resolver: ModelResolver, transport: str) -> tuple[list[dict],
                                                                                np.ndarray | None]:
     """The summary rows ("sim" and "hil") of a finished run, and the simulated SOC per seq."""
@@ -227,7 +238,7 @@ def score_run(st: RunState, resolver: ModelResolver, transport: str) -> tuple[li
     have_meas = np.isfinite(st["time_s"])
     have_est = np.isfinite(st["est_soc"]) & have_ref
     received = int(np.isfinite(st["est_soc"]).sum())
-    latency_ms = (st["est_arrival_s"] - st["ref_arrival_s"]) * 1e3
+    latency_ms = latency_of(st["est_arrival_s"], st["ref_arrival_s"])
     rows: list[dict] = []
     sim = None
     spec = resolver.spec(st.model_id) if st.model_id else None
@@ -302,7 +313,7 @@ class Evaluator:
             return
         seq = np.arange(sl.start, sl.stop)
         have = np.isfinite(st["ref_soc"][sl]) & np.isfinite(st["time_s"][sl])
-        latency_ms = (st["est_arrival_s"][sl] - st["ref_arrival_s"][sl]) * 1e3
+        latency_ms = latency_of(st["est_arrival_s"][sl], st["ref_arrival_s"][sl])
         st.recorder.log_batch(seq=seq[have], time_s=st["time_s"][sl][have],
                               soc_ref=st["ref_soc"][sl][have],
                               current_A=st["current_A"][sl][have],
