@@ -24,6 +24,31 @@ from pathlib import Path  # noqa: E402
 
 log = logging.getLogger(__name__)
 
+#: TrainConfig fields settable from the command line: (field, flag, type, help)
+TRAIN_OPTIONS = (
+    ("loop_tau_s", "--loop-tau-s", float,
+     "structured: time constant [s] with which the loop pulls an error back (default 300; "
+     "recovery from 0.1 off takes about 1.6×)"),
+    ("filtered_epochs", "--filtered-epochs", int,
+     "structured: LM epochs on the loop-filtered error (default 100; 0 keeps the pointwise fit)"),
+    ("replay_copies", "--replay", int,
+     "structured: chunks of the training current replayed through the pack model from other "
+     "initial SOC and temperature, as extra records (default 6)"),
+    ("replay_checks", "--replay-checks", int,
+     "structured: fresh replayed chunks in the early stopping (default 3)"),
+    ("tau_s", "--tau-s", float,
+     "observer: time constant [s] with which a fed-back SOC error near the truth is pulled back "
+     "(default 1000)"),
+    ("band", "--band", float,
+     "observer: |error| [fraction] beyond which the fast pull acts (default 0.01)"),
+    ("tau_band_s", "--tau-band-s", float,
+     "observer: time constant [s] of the fast pull (default 400)"),
+    ("feedback_offset", "--feedback-offset", float,
+     "observer: largest fed-back SOC error trained on [fraction] (default 0.15)"),
+    ("exact_weight", "--exact-weight", float,
+     "observer: weight of the rows fed back the true SOC (default 1)"),
+)
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout", type=int, choices=(1, 2), required=True,
@@ -45,36 +70,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, default=None,
                         help="LM epoch limit (open-loop: 3000; observer and structured's "
                              "pointwise stage: 300)")
-    parser.add_argument("--loop-tau-s", type=float, default=None,
-                        help="structured: time constant [s] with which the loop pulls an error "
-                             "back (default 300; recovery from 0.1 off takes about 1.6×)")
     parser.add_argument("--closed-loop-epochs", type=int, default=None,
                         help="LM epoch limit of the closed-loop stage (default 30)")
     parser.add_argument("--starts", type=int, default=1,
                         help="fits from independent starts; the one with the best closed-loop "
                              "validation (training record and fresh temperature-augmented "
                              "copies of it) is kept (default 1)")
-    parser.add_argument("--tau-s", type=float, default=None,
-                        help="observer: time constant [s] with which a fed-back SOC error near "
-                             "the truth is pulled back (default 1000)")
-    parser.add_argument("--band", type=float, default=None,
-                        help="observer: |error| [fraction] beyond which the fast pull acts "
-                             "(default 0.01)")
-    parser.add_argument("--tau-band-s", type=float, default=None,
-                        help="observer: time constant [s] of the fast pull (default 400)")
-    parser.add_argument("--feedback-offset", type=float, default=None,
-                        help="observer: largest fed-back SOC error trained on [fraction] "
-                             "(default 0.15)")
-    parser.add_argument("--exact-weight", type=float, default=None,
-                        help="observer: weight of the rows fed back the true SOC (default 1)")
-    parser.add_argument("--filtered-epochs", type=int, default=None,
-                        help="structured: LM epochs on the loop-filtered error (default 100; "
-                             "0 keeps the pointwise fit)")
-    parser.add_argument("--replay", type=int, default=None,
-                        help="extra training records: chunks of the training current replayed "
-                             "through the pack model from other initial SOC and temperature")
-    parser.add_argument("--replay-checks", type=int, default=None,
-                        help="structured: fresh replayed chunks in the early stopping")
+    for key, flag, kind, text in TRAIN_OPTIONS:
+        parser.add_argument(flag, dest=key, type=kind, default=None, help=text)
     parser.add_argument("--augment-rc", action="store_true",
                         help="temperature-augmented copies also move the RC-branch voltage")
     parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
@@ -112,14 +115,9 @@ def run(args: argparse.Namespace) -> int:
             args.method, "observer_epochs")] = args.epochs
     if args.closed_loop_epochs is not None:
         overrides["closed_loop_epochs"] = args.closed_loop_epochs
-    observer_flags = {"loop_tau_s": "--loop-tau-s", "tau_s": "--tau-s", "band": "--band",
-                      "tau_band_s": "--tau-band-s", "feedback_offset": "--feedback-offset",
-                      "exact_weight": "--exact-weight", "replay_copies": "--replay",
-                      "replay_checks": "--replay-checks", "filtered_epochs": "--filtered-epochs"}
-    dest = {"replay_copies": "replay"}
-    for key in observer_flags:
-        if getattr(args, dest.get(key, key)) is not None:
-            overrides[key] = getattr(args, dest.get(key, key))
+    for key, _flag, _kind, _text in TRAIN_OPTIONS:
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
     cfg = TrainConfig(**overrides)
     data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
@@ -138,9 +136,9 @@ def run(args: argparse.Namespace) -> int:
         cmd += f" --starts {args.starts}"
     if args.augment_rc:
         cmd += " --augment-rc"
-    for key, flag in observer_flags.items():
-        if getattr(args, dest.get(key, key)) is not None:
-            cmd += f" {flag} {getattr(args, dest.get(key, key)):g}"
+    for key, flag, _kind, _text in TRAIN_OPTIONS:
+        if getattr(args, key) is not None:
+            cmd += f" {flag} {getattr(args, key):g}"
     model.training["command"] = cmd
     save_model(model, args.out)
     fit = model.training["train_record_closed_loop"]
