@@ -124,10 +124,7 @@ class TrainConfig:
         if self.jacobian not in ("analytic", "torch"):
             raise ValueError(f"jacobian must be 'analytic' or 'torch', got {self.jacobian!r}")
         for name in ("epochs", "observer_epochs", "closed_loop_epochs", "temperature_copies",
-                     "voltage_epochs", "filtered_epochs"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
-        for name in ("replay_copies", "replay_checks"):
+                     "voltage_epochs", "filtered_epochs", "replay_copies", "replay_checks"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
         for name in ("row_stride", "score_stride", "filter_stride", "replay_samples"):
@@ -309,10 +306,14 @@ def _lm_closed_loop(arch, recs: list[_Scaled], theta, cfg: TrainConfig, rng, per
     return lm.theta, info
 
 
+def _current_column(arch) -> int:
+    """Regressor column of the current at delay 0."""
+    return arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
+
+
 def coulomb_fit(arch, rec: _Scaled) -> tuple[float, float]:
     """Least-squares ``(a, b)`` of the scaled SOC step ``y(t) − y(t−1) ≈ a·I(t) + b``."""
-    col = arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
-    i_s = regressors(arch, rec.xs, rec.ys)[1:, col]
+    i_s = rec.xs[1:, arch.inputs.index("current_A")]
     a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), np.diff(rec.ys),
                            rcond=None)[0]
     return float(a), float(b)
@@ -339,7 +340,7 @@ def structured_theta(arch, theta_v: np.ndarray, k: float, coulomb: tuple[float, 
     W1[:h_v, :r_in] = theta_v[:i].reshape(h_v, r_in)
     b1[:h_v] = theta_v[i : i + h_v]
     W2[:h_v] = k * theta_v[i + h_v : i + 2 * h_v]
-    col = arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
+    col = _current_column(arch)
     a, b = coulomb
     W1[h_v, col] = gain * a
     W1[h_v, r_in + arch.output_delays.index(1)] = gain * (1.0 - k)
@@ -454,12 +455,15 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         for v2, t2 in temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
                                          n_copies, rng, rc=cfg.augment_rc, dt_s=period):
             recs.append(_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys))
-    # Validation of whole fits (which start is kept): closed loop over the training record and
-    # over fresh temperature-augmented copies of it (shifts not trained on), from the true SOC.
+
+    def replayed(n: int, rng_r: np.random.Generator) -> list[_Scaled]:
+        return [_Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max))
+                for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, n, rng_r,
+                                                    cfg.replay_samples, (y_min, y_max),
+                                                    dt_s=period)]
+
     if cfg.replay_copies and cfg.method == "structured":
-        for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, cfg.replay_copies, rng,
-                                            cfg.replay_samples, (y_min, y_max), dt_s=period):
-            recs.append(_Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max)))
+        recs += replayed(cfg.replay_copies, rng)
     val_recs = []
     if cfg.method == "structured":
         # early stopping of the loop-filtered fit: a copy neither trained on nor used in checks
@@ -469,11 +473,9 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         val_recs = [_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys)
                     for v2, t2 in copies]
         if cfg.replay_checks:
-            for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, cfg.replay_checks,
-                                                np.random.default_rng([cfg.seed, 4000]),
-                                                cfg.replay_samples, (y_min, y_max), dt_s=period):
-                val_recs.append(_Scaled(arch, (x_min, x_max), c2, v2, t2,
-                                        scale(s2, y_min, y_max)))
+            val_recs += replayed(cfg.replay_checks, np.random.default_rng([cfg.seed, 4000]))
+    # Validation of whole fits (which start is kept): closed loop over the training record and
+    # over fresh temperature-augmented copies of it (shifts not trained on), from the true SOC.
     checks = [(record.voltage_V, record.temperature_C)]
     if n_copies and cfg.select_copies:
         checks += temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
