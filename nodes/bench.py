@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.demo import ensure_datasets, repo_root
+from nodes import paths
+from nodes.argtypes import int_at_least
+from nodes.demo import ensure_datasets
 from nodes.errors import UserError
 from nodes.launcher import LocalRig, Peer
 from nodes.runtime import CpuLatencyQos
@@ -143,10 +145,10 @@ def measure_recording(model: str, data: Path, logs: Path, repeats: int) -> dict:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="layout2", help="estimator to run (default layout2)")
     parser.add_argument("--dataset", default="test_a", help="dataset of --data-dir (test_a)")
-    parser.add_argument("--data-dir", default=None, help="default: data/ in the project")
-    parser.add_argument("--realtime-samples", type=int, default=100,
+    parser.add_argument("--data-dir", default=None, help="default: ./data")
+    parser.add_argument("--realtime-samples", type=int_at_least(2), default=100,
                         help="samples of the 10 Hz round-trip run per transport (default 100)")
-    parser.add_argument("--repeats", type=int, default=2,
+    parser.add_argument("--repeats", type=int_at_least(1), default=2,
                         help="repeats of the recording-cost pair (best of each is compared)")
     parser.add_argument("--skip-recording", action="store_true")
     parser.add_argument("--low-latency", action="store_true",
@@ -154,11 +156,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.realtime_samples < 2:
-        raise UserError(f"bad --realtime-samples {args.realtime_samples}: need >= 2")
-    if args.repeats < 1:
-        raise UserError(f"bad --repeats {args.repeats}: need >= 1")
-    data_dir = Path(args.data_dir) if args.data_dir else repo_root() / "data"
+    data_dir = Path(args.data_dir) if args.data_dir else paths.data_dir()
     data = ensure_datasets(data_dir, (args.dataset,), seed=0)[args.dataset]
     LOW_LATENCY[:] = ["--low-latency"] if args.low_latency else []
     result: dict = {"model": args.model, "dataset": str(data), "low_latency": args.low_latency}

@@ -1,7 +1,10 @@
 """The `soc-hil` command: one sub-command per module, imported only when used.
 
 Each sub-command module exposes ``configure(parser)`` (adds its arguments) and ``run(args) -> int``.
-Importing lazily keeps an estimator host free of torch and start-up fast.
+Importing lazily keeps an estimator host free of torch and start-up fast. Arguments are checked
+by their argparse types (``nodes.argtypes``); a sub-command reports any other mistake of the
+user as a ``UserError`` (one line naming the value, exit 2). Every other exception is a bug
+and shows its traceback.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from nodes.errors import UserError
 COMMANDS: dict[str, tuple[str, str]] = {
     "datasets": ("nodes.plant.cli", "generate the training and test datasets (10 Hz CSV)"),
     "train": ("training.cli", "train a NARX estimator with Levenberg-Marquardt"),
-    "evaluate": ("nodes.estimator.cli", "run an estimator offline over a dataset, print metrics"),
+    "evaluate": ("nodes.evaluator.cli", "run an estimator offline over a dataset, print metrics"),
     "plant": ("nodes.plant.peer", "run the plant peer (pack model or dataset replay)"),
     "estimator": ("nodes.estimator.peer", "run the estimator peer"),
     "evaluator": ("nodes.evaluator.peer", "run the evaluator peer (metrics, recordings)"),
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (UserError, ValueError, FileNotFoundError) as exc:
+    except UserError as exc:  # a mistake of the user: one line, no traceback
         if os.environ.get("SOC_HIL_DEBUG"):
             raise
         print(f"soc-hil {args.command}: error: {exc}", file=sys.stderr)

@@ -5,8 +5,8 @@ layout and a plant per dataset as separate OS processes connected over Zenoh on 
 UDP with --transport udp), runs both shipped NARX layouts on both datasets (lockstep by default),
 lets the evaluator rerun the same estimators offline, and prints the paper's Table 5
 (simulation vs HIL, MSPE and MAPE, the paper's figures beside ours). Writes
-recordings/<run>/summary.json (8 rows: 2 layouts x 2 datasets x sim/hil), the rerun recordings,
-report.md and figures; peer logs go to recordings/<run>/logs/.
+./recordings/<run>/summary.json (8 rows: 2 layouts x 2 datasets x sim/hil), the rerun
+recordings, report.md and figures (with matplotlib); peer logs go to ./recordings/<run>/logs/.
 
 Examples:
   soc-hil demo
@@ -24,7 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from nodes import paths
+from nodes.argtypes import int_at_least, pace
 from nodes.errors import UserError
+from nodes.evaluator.report import text_table5, write_report
+from nodes.evaluator.summary import load_summary, write_summary
 from nodes.launcher import LocalRig, Peer
 from nodes.runtime import Pace
 
@@ -34,76 +38,49 @@ DATASETS = ("test_a", "test_b")
 LAYOUTS = ("layout1", "layout2")
 
 
-def repo_root() -> Path:
-    import nodes
-
-    return Path(nodes.__file__).resolve().parents[1]
-
-
 def ensure_datasets(data_dir: Path, names: tuple[str, ...], seed: int) -> dict[str, Path]:
     """Paths of the named datasets, generated with `seed` if any is missing."""
     from nodes.plant.datasets import DATASET_NAMES, generate
 
-    paths = {n: data_dir / f"{n}.csv" for n in names}
-    missing = [n for n, p in paths.items() if not p.exists()]
+    files = {n: data_dir / f"{n}.csv" for n in names}
+    missing = [n for n, p in files.items() if not p.exists()]
     unknown = [n for n in missing if n not in DATASET_NAMES]
     if unknown:
-        raise UserError(f"dataset {unknown[0]!r} not found at {paths[unknown[0]]} (generated "
+        raise UserError(f"dataset {unknown[0]!r} not found at {files[unknown[0]]} (generated "
                         f"datasets are {', '.join(DATASET_NAMES)})")
     if missing:
         print(f"generating datasets in {data_dir} (seed {seed}) ...", file=sys.stderr)
         generate(data_dir, seed=seed)
-    return paths
+    return files
 
 
 def git_commit() -> str | None:
+    """The short commit of the checkout this package runs from (None when installed)."""
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo_root(),
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
                              capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
-def table5(summary: dict) -> str:
-    """The paper's Table 5 as text: layout x dataset, sim and HIL MSPE/MAPE, paper MAPE."""
-    from nodes.evaluator.report import PAPER_TABLE5, fmt_mspe, fmt_pct
-
-    rows = {(r["layout"], r["dataset"], r["mode"]): r for r in summary["runs"]}
-    head = (f"{'layout':8} {'dataset':8} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
-            f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms")
-    lines = [head, "-" * len(head)]
-    for layout, dataset in sorted({(k[0], k[1]) for k in rows}):
-        sim = rows.get((layout, dataset, "sim"), {})
-        hil = rows.get((layout, dataset, "hil"), {})
-        paper = PAPER_TABLE5.get((layout, dataset), {})
-        lat = hil.get("latency_ms") or {}
-        p50, p99 = lat.get("p50"), lat.get("p99")
-        lat_text = f"{p50:.3f}/{p99:.3f}" if p50 is not None else "-"
-        lines.append(
-            f"{layout:8} {dataset:8} {fmt_mspe(sim.get('mspe')):>10} {fmt_pct(sim.get('mape')):>9}"
-            f" {fmt_mspe(hil.get('mspe')):>10} {fmt_pct(hil.get('mape')):>9}"
-            f" {fmt_pct(paper.get('mape')):>10}  {str(hil.get('identical_to_sim')):9}"
-            f" {hil.get('lost', '-'):>5} {hil.get('late', '-'):>5}  {lat_text}")
-    return "\n".join(lines)
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
-    parser.add_argument("--pace", default="lockstep",
+    parser.add_argument("--pace", type=pace, default=Pace.parse("lockstep"),
                         help="lockstep (default) | realtime (10 Hz: a test runs ~40 min) | Nx")
     parser.add_argument("--data-dir", default=None, metavar="DIR",
                         help="where test_a.csv / test_b.csv are (generated if missing; "
-                        "default: data/ in the project)")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed if generated")
+                        "default: ./data)")
+    parser.add_argument("--seed", type=int_at_least(0), default=0,
+                        help="dataset seed if generated")
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="run folder (default: recordings/<date-time>)")
+                        help="run folder (default: ./recordings/<date-time>)")
     parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), metavar="MODEL",
                         help="estimators to run (default: layout1 layout2; also coulomb, ekf, "
                         "or artifact paths)")
     parser.add_argument("--datasets", nargs="+", default=list(DATASETS), metavar="NAME",
                         help="datasets of --data-dir to run (default: test_a test_b)")
-    parser.add_argument("--limit", type=int, default=None, metavar="N",
+    parser.add_argument("--limit", type=int_at_least(2), default=None, metavar="N",
                         help="send only the first N samples of each dataset")
     parser.add_argument("--no-record", action="store_true", help="no rerun recordings")
     parser.add_argument("--no-report", action="store_true", help="no report.md / figures")
@@ -113,19 +90,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    pace = Pace.parse(args.pace)
-    root = repo_root()
-    data_dir = Path(args.data_dir) if args.data_dir else root / "data"
+    run_pace = args.pace
+    data_dir = Path(args.data_dir) if args.data_dir else paths.data_dir()
     for name in args.datasets:
         if "/" in name or not name:
             raise UserError(f"bad --datasets entry {name!r}: a dataset name like test_a")
-    paths = ensure_datasets(data_dir, tuple(args.datasets), args.seed)
-    out_dir = Path(args.out) if args.out else root / "recordings" / time.strftime(
-        "%Y%m%d-%H%M%S")
+    files = ensure_datasets(data_dir, tuple(args.datasets), args.seed)
+    out_dir = Path(args.out) if args.out else paths.new_run_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     logs = out_dir / "logs"
     rig = LocalRig(args.transport)
-    n_runs = len(args.layouts) * len(paths)
+    n_runs = len(args.layouts) * len(files)
     eval_args = ["--out", str(out_dir), "--runs", str(n_runs)]
     for m in args.layouts:
         eval_args += ["--model", m]
@@ -143,13 +118,13 @@ def run(args: argparse.Namespace) -> int:
                              log_dir=logs)
             try:
                 estimator.wait_ready()
-                for name, path in paths.items():
+                for name, path in files.items():
                     stats_path = logs / f"plant-{layout}-{name}.json"
-                    plant_args = ["--data", str(path), "--pace", str(pace), "--stats-json",
+                    plant_args = ["--data", str(path), "--pace", str(run_pace), "--stats-json",
                                   str(stats_path), *low, *rig.args("plant")]
                     if args.limit:
                         plant_args += ["--limit", str(args.limit)]
-                    print(f"run: {layout} on {name} over {args.transport} ({pace})",
+                    print(f"run: {layout} on {name} over {args.transport} ({run_pace})",
                           file=sys.stderr)
                     plant = Peer("plant", plant_args, log_dir=logs, quiet=False)
                     rc = plant.wait()
@@ -165,16 +140,13 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"evaluator failed ({rc}); see {evaluator.log_path}")
     finally:
         evaluator.stop()
-    summary_path = out_dir / "summary.json"
-    summary = json.loads(summary_path.read_text())
-    summary.update(run=out_dir.name, git_commit=git_commit(), pace=str(pace),
-                   transport=args.transport, models=list(args.layouts),
-                   datasets={n: str(p) for n, p in paths.items()}, plant=plant_stats)
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    info, rows = load_summary(out_dir)
+    info.update(run=out_dir.name, git_commit=git_commit(), pace=str(run_pace),
+                transport=args.transport, models=list(args.layouts),
+                datasets={n: str(p) for n, p in files.items()}, plant=plant_stats)
+    write_summary(out_dir, rows, info)
     if not args.no_report:
-        from nodes.evaluator.report import write_report
-
         write_report(out_dir)
-    print(table5(summary))
+    print(text_table5(rows))
     print(f"\nrun folder: {out_dir}\nwall time: {time.perf_counter() - t0:.1f} s")
     return 0

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.errors import UserError
 
 
 class StopFlag:
@@ -58,6 +57,7 @@ class Pace:
 
     @classmethod
     def parse(cls, text: str) -> Pace:
+        """``realtime`` | ``lockstep`` | ``Nx`` (N > 0); ``ValueError`` naming anything else."""
         text = text.strip().lower()
         if text == "lockstep":
             return cls(lockstep=True, speedup=float("inf"))
@@ -65,7 +65,7 @@ class Pace:
             return cls(lockstep=False, speedup=1.0)
         m = re.fullmatch(r"([0-9]*\.?[0-9]+)x", text)
         if not m or float(m.group(1)) <= 0:
-            raise UserError(f"bad --pace {text!r}: expected realtime, lockstep or Nx (e.g. 10x)")
+            raise ValueError(f"bad pace {text!r}: expected realtime, lockstep or Nx (e.g. 10x)")
         return cls(lockstep=False, speedup=float(m.group(1)))
 
     def __str__(self) -> str:

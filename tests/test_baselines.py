@@ -8,7 +8,7 @@ import pytest
 from nodes.estimator import make_estimator, run_offline
 from nodes.estimator.coulomb import CoulombEstimator
 from nodes.estimator.ekf import EkfEstimator
-from nodes.evaluator.metrics import recovery_time_s, soc_metrics
+from nodes.metrics import recovery_time_s, soc_metrics
 
 
 def test_coulomb_integrates_the_measured_current_exactly():

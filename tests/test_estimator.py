@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nodes.estimator import make_estimator, models_dir, run_offline
-from nodes.evaluator.metrics import recovery_time_s, soc_metrics
+from nodes.metrics import recovery_time_s, soc_metrics
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from nodes.evaluator.metrics import recovery_time_s, soc_metrics
+from nodes.metrics import recovery_time_s, soc_metrics
 
 
 def test_soc_metrics_values():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from nodes.cli import main
-from nodes.evaluator.metrics import soc_metrics
+from nodes.metrics import soc_metrics
 from nodes.evaluator.recorder import RunRecorder, rrd_path
 from nodes.evaluator.report import PAPER_TABLE5, norm_dataset, norm_layout, write_report
 from nodes.evaluator.view import newest_run, resolve_run

@@ -13,7 +13,7 @@ from codec.messages import Decoder, Estimate, Measurement, RunControl, encode
 from nodes.estimator import make_estimator, run_offline
 from nodes.estimator.peer import EstimatorService
 from nodes.estimator.peer import serve as serve_estimator
-from nodes.evaluator.metrics import soc_metrics
+from nodes.metrics import soc_metrics
 from nodes.evaluator.peer import Evaluator, ModelResolver
 from nodes.evaluator.peer import serve as serve_evaluator
 from nodes.plant.peer import publish_run, run_from_csv

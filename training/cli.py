@@ -4,8 +4,10 @@ Reads a dataset CSV (``soc-hil datasets``), trains and writes a model artifact (
 without torch; see nodes/estimator/artifact.py). Deterministic for a given --seed.
 The shipped models are reproduced by:
 
-  soc-hil train --layout 1 --data data/train.csv --out models/layout1.json
-  soc-hil train --layout 2 --data data/train.csv --out models/layout2.json
+  soc-hil train --layout 1 --data data/train.csv --out nodes/estimator/models/layout1.json
+  soc-hil train --layout 2 --data data/train.csv --out nodes/estimator/models/layout2.json
+
+The artifact records the command that made it, with every option that shaped the model.
 """
 
 from __future__ import annotations
@@ -21,6 +23,10 @@ import json  # noqa: E402
 import logging  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from nodes import paths  # noqa: E402
+from nodes.argtypes import int_at_least  # noqa: E402
+from nodes.errors import UserError  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +60,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout", type=int, choices=(1, 2), required=True,
                         help="network layout: 1 (I, V; 11 neurons) or 2 (I, V and 500-sample "
                              "means, delays 0:1 / 1:2; 6 neurons)")
-    parser.add_argument("--data", type=Path, default=Path("data/train.csv"),
-                        help="training dataset CSV (default: data/train.csv)")
+    parser.add_argument("--data", type=Path, default=paths.data_dir() / "train.csv",
+                        help="training dataset CSV (default: ./data/train.csv)")
     parser.add_argument("--out", type=Path, required=True, help="artifact to write (.json)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--seed", type=int_at_least(0), default=0,
+                        help="random seed (default 0)")
     parser.add_argument("--method", choices=("structured", "open-loop", "observer", "closed-loop"),
                         default="structured",
                         help="structured (default): a coulomb-count neuron plus a voltage-based "
@@ -66,13 +73,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "closed-loop: observer + LM on closed-loop windows")
     parser.add_argument("--no-temperature", action="store_true",
                         help="inputs as in the paper (I, V) without the cell temperature")
-    parser.add_argument("--hidden", type=int, default=None, help="hidden neurons (layout default)")
-    parser.add_argument("--epochs", type=int, default=None,
+    parser.add_argument("--hidden", type=int_at_least(1), default=None,
+                        help="hidden neurons (layout default)")
+    parser.add_argument("--epochs", type=int_at_least(0), default=None,
                         help="LM epoch limit (open-loop: 3000; observer and structured's "
                              "pointwise stage: 300)")
-    parser.add_argument("--closed-loop-epochs", type=int, default=None,
+    parser.add_argument("--closed-loop-epochs", type=int_at_least(0), default=None,
                         help="LM epoch limit of the closed-loop stage (default 30)")
-    parser.add_argument("--starts", type=int, default=1,
+    parser.add_argument("--starts", type=int_at_least(1), default=1,
                         help="fits from independent starts; the one with the best closed-loop "
                              "validation (training record and fresh temperature-augmented "
                              "copies of it) is kept (default 1)")
@@ -82,29 +90,53 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="temperature-augmented copies also move the RC-branch voltage")
     parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
                         help="teacher-forced Jacobian: closed form or torch.func (same values)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--threads", type=int_at_least(1), default=1,
+                        help="torch threads (default 1; more threads sum in another order)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def train_command(args: argparse.Namespace) -> str:
+    """The ``soc-hil train`` command that reproduces the model: every option that shapes it
+    (defaults left out; --out, --no-progress and -v do not shape it)."""
+    cmd = f"soc-hil train --layout {args.layout} --data {args.data.name} --seed {args.seed}"
+    if args.method != "structured":
+        cmd += f" --method {args.method}"
+    if args.no_temperature:
+        cmd += " --no-temperature"
+    for flag, value in (("--hidden", args.hidden), ("--epochs", args.epochs),
+                        ("--closed-loop-epochs", args.closed_loop_epochs)):
+        if value is not None:
+            cmd += f" {flag} {value}"
+    if args.starts != 1:
+        cmd += f" --starts {args.starts}"
+    for key, flag, _kind, _text in TRAIN_OPTIONS:
+        if getattr(args, key) is not None:
+            cmd += f" {flag} {getattr(args, key):g}"
+    if args.augment_rc:
+        cmd += " --augment-rc"
+    if args.jacobian != "analytic":
+        cmd += f" --jacobian {args.jacobian}"
+    if args.threads != 1:
+        cmd += f" --threads {args.threads}"
+    return cmd
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from nodes.dataset import load_csv
     from nodes.estimator.artifact import save_model
     from nodes.estimator.narx import layout_architecture
-    from nodes.plant.datasets import load_csv
     from training.train import Record, TrainConfig, file_sha256, train_narx
 
-    if args.starts < 1:
-        raise ValueError(f"--starts must be ≥ 1, got {args.starts}")
-    if args.threads < 1:
-        raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
-    if args.hidden is not None and args.hidden < 1:
-        raise ValueError(f"--hidden must be ≥ 1, got {args.hidden}")
-    if not args.data.exists():
-        raise FileNotFoundError(f"training data not found: {args.data} "
-                                "(create it with: soc-hil datasets --out data)")
+    if not args.data.is_file():
+        raise UserError(f"training data not found: {args.data} "
+                        "(create it with: soc-hil datasets --out data)")
     torch.set_num_threads(args.threads)
-    ds = load_csv(args.data)
+    try:
+        ds = load_csv(args.data)
+    except ValueError as exc:
+        raise UserError(f"bad --data: {exc}") from None
     arch = layout_architecture(args.layout, hidden=args.hidden,
                                temperature=not args.no_temperature)
     overrides: dict = {"seed": args.seed, "method": args.method, "jacobian": args.jacobian,
@@ -118,7 +150,10 @@ def run(args: argparse.Namespace) -> int:
     for key, _flag, _kind, _text in TRAIN_OPTIONS:
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    cfg = TrainConfig(**overrides)
+    try:
+        cfg = TrainConfig(**overrides)
+    except ValueError as exc:  # TrainConfig names the bad field and value
+        raise UserError(str(exc)) from None
     data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
     model = train_narx(arch, ds.time_s,
@@ -127,19 +162,7 @@ def run(args: argparse.Namespace) -> int:
                        cfg, data_info)
     seconds = time.perf_counter() - t0
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs
-    cmd = f"soc-hil train --layout {args.layout} --data {args.data.name} --seed {args.seed}"
-    if args.method != "structured":
-        cmd += f" --method {args.method}"
-    if args.no_temperature:
-        cmd += " --no-temperature"
-    if args.starts != 1:
-        cmd += f" --starts {args.starts}"
-    if args.augment_rc:
-        cmd += " --augment-rc"
-    for key, flag, _kind, _text in TRAIN_OPTIONS:
-        if getattr(args, key) is not None:
-            cmd += f" {flag} {getattr(args, key):g}"
-    model.training["command"] = cmd
+    model.training["command"] = train_command(args)
     save_model(model, args.out)
     fit = model.training["train_record_closed_loop"]
     print(json.dumps({"out": str(args.out), "model_id": model.model_id,

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from scipy.signal import lfilter
 
-from nodes.estimator.base import sample_dt_s
+from nodes.dataset import sample_period_s
 from nodes.estimator.narx import (
     NarxArchitecture,
     NarxModel,
@@ -66,7 +66,7 @@ from nodes.estimator.narx import (
     scale,
     unscale,
 )
-from nodes.evaluator.metrics import soc_metrics
+from nodes.metrics import soc_metrics
 from training.augment import replay_copies, temperature_copies
 from training.closed_loop import Windows, closed_loop, make_windows
 from training.lm import LMConfig, levenberg_marquardt
@@ -437,7 +437,7 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    period = float(sample_dt_s(time_s)[0])
+    period = sample_period_s(time_s)
     arch = dataclasses.replace(arch, sample_period_s=period)
     soc = np.asarray(record.soc, dtype=np.float64)
     raw = input_series(arch, record.current_A, record.voltage_V, record.temperature_C)

@@ -17,7 +17,9 @@ import logging
 import sys
 from pathlib import Path
 
-from nodes.plant.datasets import Profile, Segment, simulate_profile, write_csv
+from nodes.dataset import load_csv, write_csv
+from nodes.evaluator.offline import evaluate
+from nodes.plant.datasets import Profile, Segment, simulate_profile
 
 __all__ = ["VALIDATION_PROFILES", "SENSOR_SEED", "write_validation_records", "main"]
 
@@ -67,11 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    from nodes.estimator.cli import evaluate
-
     try:
         paths = write_validation_records(args.out)
-        scores = {spec: {name: evaluate(spec, path)["mspe"] for name, path in paths.items()}
+        scores = {spec: {name: evaluate(spec, load_csv(path))["mspe"] for name, path in paths.items()}
                   for spec in args.model}
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)

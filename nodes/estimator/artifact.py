@@ -119,8 +119,12 @@ def save_model(model: NarxModel, path) -> Path:
 
 
 def load_model(path) -> NarxModel:
-    """Read an artifact written by :func:`save_model` (``FileNotFoundError``, ``ArtifactError``)."""
-    path = Path(path)
+    """Read an artifact written by :func:`save_model` (``FileNotFoundError``, ``ArtifactError``).
+
+    ``path``: a file path or an ``importlib.resources`` traversable (shipped artifacts).
+    """
+    if not hasattr(path, "read_text"):
+        path = Path(path)
     text = path.read_text()
     try:
         d = json.loads(text)

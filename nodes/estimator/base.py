@@ -7,7 +7,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Estimator", "run_offline", "check_initial_soc", "sample_dt_s"]
+from nodes.dataset import sample_dt_s
+
+__all__ = ["Estimator", "run_offline", "check_initial_soc"]
 
 
 @runtime_checkable
@@ -52,26 +54,15 @@ def inputs_ok(current_A: float, voltage_V: float, temperature_C: float, dt_s: fl
     )
 
 
-def sample_dt_s(time_s) -> np.ndarray:
-    """Per-sample step [s] from a time axis: differences, the first one = the median period."""
-    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
-    if t.size < 2:
-        raise ValueError(f"time_s needs at least 2 samples to know the sample period, got {t.size}")
-    diffs = np.diff(t)
-    dt = np.empty_like(t)
-    dt[0] = float(np.median(diffs))
-    dt[1:] = diffs
-    return dt
-
-
 def run_offline(
     est: Estimator, current_A, voltage_V, temperature_C, time_s, initial_soc
 ) -> np.ndarray:
     """Run ``est`` over a whole series ("simulation"); returns the SOC estimates, shape (n,).
 
     Calls ``reset(initial_soc)`` and then ``step`` sample by sample, so the result is bit-for-bit
-    what a live (HIL) run of the same estimator produces on the same measurements. ``dt_s`` is
-    the difference of ``time_s``; for the first sample, the median sample period.
+    what a live (HIL) run of the same estimator produces on the same measurements. ``dt_s``
+    follows ``nodes.dataset.sample_dt_s``: the difference of ``time_s``, for the first sample
+    the median period.
     """
     i = np.asarray(current_A, dtype=np.float64).reshape(-1)
     v = np.asarray(voltage_V, dtype=np.float64).reshape(-1)

@@ -1,41 +1,117 @@
-"""Extended Kalman filter on the pack's 1RC Thevenin model, with the plant's tables.
+"""Extended Kalman filter on a 1RC Thevenin model of the pack, with its own cell parameters.
 
 State ``x = [soc, v_rc_V]``; per step of ``dt`` with the measured current ``I`` (positive =
 discharge) and the measured cell temperature ``T``::
 
     soc⁻  = soc − I·dt / (3600·Q)
-    v_rc⁻ = a·v_rc + R1(soc, T)·(1 − a)·I,        a = exp(−dt / τ1(soc, T))
-    V     = OCV(soc⁻, T) − R0(soc⁻, T)·I − v_rc⁻   (measurement)
+    v_rc⁻ = a·v_rc + R1(T)·(1 − a)·I,        a = exp(−dt / τ1(T))
+    V     = OCV(soc⁻, T) − R0(T)·I − v_rc⁻   (measurement)
 
 Process noise: the current sensor error (``current_noise_A``, as a random walk of the SOC and
-of v_rc); measurement noise ``voltage_noise_V``. The tables (OCV, R0, R1, τ1 over SOC × T) are
-sampled once from ``nodes.plant.pack`` on a fine grid and interpolated bilinearly per step.
+of v_rc); measurement noise ``voltage_noise_V``. The model is what the EKF's parameter file
+says (``nodes/estimator/models/ekf_cell.json``, identified from the LG HG2 HPPC tests by
+``training/identify_ekf.py``): OCV from about a dozen rest points per test temperature, and one
+R0, R1, τ1 per temperature. It is sampled once on a fine SOC × temperature grid and
+interpolated bilinearly per step. It never reads the plant's tables.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from bisect import bisect_right
+from dataclasses import dataclass
 
 import numpy as np
 
+from nodes import paths
 from nodes.estimator.base import check_initial_soc, inputs_ok
 
-__all__ = ["EkfEstimator"]
+__all__ = ["EkfEstimator", "EkfCellParams", "load_ekf_params"]
+
+GAS_CONSTANT_J_PER_MOL_K = 8.314462618
+KELVIN = 273.15
+
+
+@dataclass(frozen=True)
+class EkfCellParams:
+    """The EKF's pack model: OCV points and R0, R1, τ1 per test temperature (pack level)."""
+
+    capacity_Ah: float
+    temperatures_C: tuple[float, ...]
+    ocv_soc: tuple[tuple[float, ...], ...]
+    ocv_V: tuple[tuple[float, ...], ...]
+    r0_ohm: tuple[float, ...]
+    r1_ohm: tuple[float, ...]
+    tau1_s: tuple[float, ...]
+    activation_energy_J_per_mol: float
+
+    def tables(self, soc, temp_C) -> tuple[np.ndarray, ...]:
+        """(OCV [V], R0 [Ω], R1 [Ω], τ1 [s]) at grids ``soc`` (m,) × ``temp_C`` (k,): (k, m)."""
+        soc = np.asarray(soc, float)
+        temps = np.asarray(self.temperatures_C, float)
+        rows = np.array([np.interp(soc, s, v) for s, v in zip(self.ocv_soc, self.ocv_V,
+                                                              strict=True)])
+        out_ocv, out_r = [], {"r0": [], "r1": [], "tau": []}
+        inv = 1.0 / (temps + KELVIN)
+        for t in np.asarray(temp_C, float):
+            out_ocv.append([np.interp(t, temps, rows[:, j]) for j in range(soc.size)])
+            x = 1.0 / (t + KELVIN)
+            edge = 0 if t < temps[0] else -1 if t > temps[-1] else None
+            for key, vals in (("r0", self.r0_ohm), ("r1", self.r1_ohm)):
+                lr = np.log(np.asarray(vals))
+                if edge is None:  # piecewise Arrhenius: linear in ln R over 1/T
+                    out_r[key].append(math.exp(np.interp(x, inv[::-1], lr[::-1])))
+                else:
+                    ea = self.activation_energy_J_per_mol / GAS_CONSTANT_J_PER_MOL_K
+                    out_r[key].append(math.exp(lr[edge] + ea * (x - inv[edge])))
+            out_r["tau"].append(float(np.interp(t, temps, self.tau1_s)))
+        shape = (len(out_ocv), soc.size)
+        return (np.asarray(out_ocv),
+                *(np.broadcast_to(np.asarray(out_r[k])[:, None], shape)
+                  for k in ("r0", "r1", "tau")))
+
+
+def load_ekf_params(path=None) -> EkfCellParams:
+    """The EKF's parameter file (default: the shipped ``ekf_cell.json``).
+
+    Raises ``ValueError`` naming the bad key for a malformed file.
+    """
+    src = paths.ekf_params_file() if path is None else path
+    d = json.loads(src.read_text())
+    try:
+        p = EkfCellParams(
+            capacity_Ah=float(d["capacity_Ah"]),
+            temperatures_C=tuple(float(t) for t in d["temperatures_C"]),
+            ocv_soc=tuple(tuple(float(x) for x in r) for r in d["ocv_soc"]),
+            ocv_V=tuple(tuple(float(x) for x in r) for r in d["ocv_V"]),
+            r0_ohm=tuple(float(x) for x in d["r0_ohm"]),
+            r1_ohm=tuple(float(x) for x in d["r1_ohm"]),
+            tau1_s=tuple(float(x) for x in d["tau1_s"]),
+            activation_energy_J_per_mol=float(d["activation_energy_J_per_mol"]),
+        )
+    except KeyError as exc:
+        raise ValueError(f"EKF parameter file {src}: missing key {exc.args[0]!r}") from None
+    n = len(p.temperatures_C)
+    for key in ("ocv_soc", "ocv_V", "r0_ohm", "r1_ohm", "tau1_s"):
+        if len(getattr(p, key)) != n:
+            raise ValueError(f"EKF parameter file {src}: {key} needs {n} entries")
+    for k, (s, v) in enumerate(zip(p.ocv_soc, p.ocv_V, strict=True)):
+        if len(s) != len(v) or len(s) < 2 or np.any(np.diff(s) <= 0) or np.any(np.diff(v) <= 0):
+            raise ValueError(f"EKF parameter file {src}: ocv_soc/ocv_V[{k}] must be increasing "
+                             "pairs of equal length")
+    return p
 
 
 class _Grid:
-    """Bilinear scalar look-up of pack tables sampled on a fine SOC × temperature grid."""
+    """Bilinear scalar look-up of the model sampled on a fine SOC × temperature grid."""
 
-    def __init__(self, params, soc_step: float = 0.005, t_min_C: float = -20.0,
+    def __init__(self, params: EkfCellParams, soc_step: float = 0.005, t_min_C: float = -20.0,
                  t_max_C: float = 60.0, t_step_C: float = 1.0) -> None:
-        from nodes.plant.pack import ocv_V, r0_ohm, r1_ohm, tau1_s
-
         self.sg = np.round(np.arange(0.0, 1.0 + soc_step / 2, soc_step), 12)
         self.tg = np.arange(t_min_C, t_max_C + t_step_C / 2, t_step_C)
-        s, t = np.meshgrid(self.sg, self.tg)
-        self.tabs = [np.asarray(f(params, s, t), dtype=float).tolist()
-                     for f in (ocv_V, r0_ohm, r1_ohm, tau1_s)]
+        self.tabs = [np.asarray(tab, dtype=float).tolist()
+                     for tab in params.tables(self.sg, self.tg)]
         self.ds = soc_step
         self.t0, self.dt = float(self.tg[0]), t_step_C
         self.ns, self.nt = self.sg.size, self.tg.size
@@ -62,16 +138,13 @@ class _Grid:
 
 
 class EkfEstimator:
-    """EKF SOC estimator (1RC model, plant tables). See the module docstring."""
+    """EKF SOC estimator (1RC model, its own parameters). See the module docstring."""
 
     name = "ekf"
 
-    def __init__(self, params=None, current_noise_A: float = 1.0,
+    def __init__(self, params: EkfCellParams | None = None, current_noise_A: float = 1.0,
                  voltage_noise_V: float = 0.05, initial_soc_std: float = 0.1) -> None:
-        if params is None:
-            from nodes.plant.pack import default_pack_params
-
-            params = default_pack_params()
+        params = params or load_ekf_params()
         for key, val in (("current_noise_A", current_noise_A),
                          ("voltage_noise_V", voltage_noise_V),
                          ("initial_soc_std", initial_soc_std)):
@@ -80,11 +153,10 @@ class EkfEstimator:
         self.params = params
         self._grid = _Grid(params)
         self._q_As = 3600.0 * float(params.capacity_Ah)
-        self._use_rc = bool(params.use_rc)
         self._sig_i = float(current_noise_A)
         self._r = float(voltage_noise_V) ** 2
         self._p0 = float(initial_soc_std) ** 2
-        self.model_id = f"ekf:1rc:{params.capacity_Ah:g}Ah"
+        self.model_id = f"ekf:1rc-hppc:{params.capacity_Ah:g}Ah"
         self._soc: float | None = None
 
     def reset(self, initial_soc: float) -> None:
@@ -100,9 +172,9 @@ class EkfEstimator:
             return self._soc
         i, v, t, dt = float(current_A), float(voltage_V), float(temperature_C), float(dt_s)
         (_, _, r1, tau), _ = self._grid.lookup(self._soc, t)
-        a = math.exp(-dt / tau) if self._use_rc else 0.0
+        a = math.exp(-dt / tau)
         soc = self._soc - i * dt / self._q_As
-        vrc = a * self._vrc + r1 * (1.0 - a) * i if self._use_rc else 0.0
+        vrc = a * self._vrc + r1 * (1.0 - a) * i
         # current-sensor error drives both states: q = var(dI)·dt² scaled into each state
         q_soc = (self._sig_i * dt / self._q_As) ** 2 * 10.0
         q_v = (self._sig_i * r1 * (1.0 - a)) ** 2

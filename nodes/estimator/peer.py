@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass
 
 from codec.messages import SOC_ESTIMATE_RANGE, Decoder, Estimate, Measurement, RunControl, encode
+from nodes.argtypes import fraction, int_at_least
+from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
 from nodes.estimator.base import check_initial_soc
 from nodes.runtime import CpuLatencyQos, StopFlag, add_low_latency_arg, write_ready_file
@@ -127,10 +129,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="layout2",
                         help="layout1 | layout2 (shipped) | coulomb | ekf | PATH of an artifact "
                         "(default: layout2)")
-    parser.add_argument("--initial-soc", type=float, default=None, metavar="X",
+    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
                         help="start every run from SOC X (0..1) instead of the run's announced "
                         "stored SOC")
-    parser.add_argument("--runs", type=int, default=0, metavar="N",
+    parser.add_argument("--runs", type=int_at_least(0), default=0, metavar="N",
                         help="exit after N runs have ended (default 0: run until Ctrl-C/SIGTERM)")
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
@@ -162,9 +164,10 @@ def serve(transport: Transport, service: EstimatorService, stop: StopFlag, runs:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.runs < 0:
-        raise ValueError(f"bad --runs {args.runs}: must be >= 0")
-    service = EstimatorService(args.model, args.initial_soc)
+    try:
+        service = EstimatorService(args.model, args.initial_soc)
+    except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
+        raise UserError(f"bad --model {args.model!r}: {exc}") from None
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="estimator") as transport:
         log.info("estimator %s on rig %s over %s", service.model_id, transport.rig, transport.name)

@@ -31,9 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from codec.messages import Decoder, Estimate, Measurement, Reference, RunControl
+from nodes import paths
+from nodes.argtypes import int_at_least
 from nodes.errors import UserError
-from nodes.estimator import SHIPPED, make_estimator, run_offline
-from nodes.evaluator.metrics import soc_metrics
+from nodes.estimator import ESTIMATOR_SPECS, make_estimator, run_offline
+from nodes.evaluator.summary import SummaryRow, load_summary, write_summary
+from nodes.metrics import soc_metrics
 from nodes.runtime import (
     CpuLatencyQos,
     StopFlag,
@@ -230,8 +233,8 @@ def latency_of(est_arrival_s: np.ndarray, ref_arrival_s: np.ndarray) -> np.ndarr
         return np.maximum((est_arrival_s - ref_arrival_s) * 1e3, 0.0)
 
 
-def score_run(st: RunState, resolver: ModelResolver, transport: str) -> tuple[list[dict],
-                                                                               np.ndarray | None]:
+def score_run(st: RunState, resolver: ModelResolver,
+              transport: str) -> tuple[list[SummaryRow], np.ndarray | None]:
     """The summary rows ("sim" and "hil") of a finished run, and the simulated SOC per seq."""
     layout = resolver.name(st.model_id) if st.model_id else "unknown"
     have_ref = np.isfinite(st["ref_soc"])
@@ -239,7 +242,7 @@ def score_run(st: RunState, resolver: ModelResolver, transport: str) -> tuple[li
     have_est = np.isfinite(st["est_soc"]) & have_ref
     received = int(np.isfinite(st["est_soc"]).sum())
     latency_ms = latency_of(st["est_arrival_s"], st["ref_arrival_s"])
-    rows: list[dict] = []
+    rows: list[SummaryRow] = []
     sim = None
     spec = resolver.spec(st.model_id) if st.model_id else None
     if spec is not None and have_meas.sum() >= 2:
@@ -248,28 +251,26 @@ def score_run(st: RunState, resolver: ModelResolver, transport: str) -> tuple[li
         sim[idx] = run_offline(make_estimator(spec), st["current_A"][idx], st["voltage_V"][idx],
                                st["temperature_C"][idx], st["time_s"][idx], st.initial_soc)
         ok = have_ref & np.isfinite(sim)
-        rows.append({"layout": layout, "dataset": st.dataset, "mode": "sim", "transport": None,
-                     **soc_metrics(st["ref_soc"][ok], sim[ok]), "received": int(ok.sum()),
-                     "lost": 0, "duplicates": 0, "late": 0,
-                     "latency_ms": {"p50": None, "p99": None, "max": None},
-                     "identical_to_sim": None})
+        rows.append(SummaryRow(layout, st.dataset, "sim", received=int(ok.sum()), lost=0,
+                               duplicates=0, late=0).with_metrics(
+                                   soc_metrics(st["ref_soc"][ok], sim[ok])))
     elif st.model_id:
         log.warning("run %s: model %s is not known here: no simulation (pass --model)",
                     st.run_id, st.model_id)
-    hil = (soc_metrics(st["ref_soc"][have_est], st["est_soc"][have_est]) if have_est.any()
-           else {"mspe": None, "mape": None, "rmse": None, "mae": None, "samples": 0})
     identical = None
     if sim is not None and received:
         both = np.isfinite(st["est_soc"])
         identical = bool(received == st.samples and np.array_equal(st["est_soc"][both],
                                                                    sim[both]))
-    rows.append({"layout": layout, "dataset": st.dataset, "mode": "hil", "transport": transport,
-                 **hil, "received": received, "lost": st.samples - received,
-                 "duplicates": st.duplicates,
-                 "late": int((latency_ms > st.sample_period_s * 1e3).sum()),
-                 "latency_ms": percentiles(latency_ms), "identical_to_sim": identical,
-                 "run_id": st.run_id, "model": st.model_id,
-                 "compute_us_p50": percentiles(st["compute_us"])["p50"]})
+    hil = SummaryRow(layout, st.dataset, "hil", transport=transport, samples=0,
+                     received=received, lost=st.samples - received, duplicates=st.duplicates,
+                     late=int((latency_ms > st.sample_period_s * 1e3).sum()),
+                     latency_ms=percentiles(latency_ms), identical_to_sim=identical,
+                     run_id=st.run_id, model=st.model_id,
+                     compute_us_p50=percentiles(st["compute_us"])["p50"])
+    if have_est.any():
+        hil = hil.with_metrics(soc_metrics(st["ref_soc"][have_est], st["est_soc"][have_est]))
+    rows.append(hil)
     return rows, sim
 
 
@@ -285,17 +286,16 @@ class Evaluator:
         self.transport_name = transport_name
         self.record = record
         self.rerun_connect = rerun_connect
-        self.runs: list[dict] = []
+        self.runs: list[SummaryRow] = []
+        self.info: dict = {}
         self.runs_done = 0
         self._load_existing()
 
     def _load_existing(self) -> None:
-        path = self.out_dir / "summary.json"
-        if path.exists():  # another evaluator session of the same run folder: append
-            try:
-                self.runs = list(json.loads(path.read_text()).get("runs", []))
-            except (ValueError, AttributeError):
-                log.warning("%s is not a summary: starting a new one", path)
+        try:  # another evaluator session of the same run folder: append
+            self.info, self.runs = load_summary(self.out_dir)
+        except ValueError as exc:
+            log.warning("%s: starting a new summary", exc)
 
     def _recorder(self, st: RunState):
         if st.recorder is None and self.record and st.model_id:
@@ -335,15 +335,11 @@ class Evaluator:
         self.runs_done += 1
         self.write_summary()
         hil = rows[-1]
-        log.info("run %s scored: %s %s mape=%s received=%d lost=%d", st.run_id, hil["layout"],
-                 hil["dataset"], hil["mape"], hil["received"], hil["lost"])
+        log.info("run %s scored: %s %s mape=%s received=%d lost=%d", st.run_id, hil.layout,
+                 hil.dataset, hil.mape, hil.received, hil.lost)
 
     def write_summary(self) -> Path:
-        path = self.out_dir / "summary.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"runs": self.runs}, indent=2) + "\n")
-        tmp.replace(path)  # atomic: a reader never sees half a summary
-        return path
+        return write_summary(self.out_dir, self.runs, self.info)
 
     def poll(self, stopping: bool = False) -> None:
         now = time.monotonic()
@@ -357,8 +353,8 @@ class Evaluator:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="run folder for summary.json and recordings "
-                        "(default: recordings/<date-time>)")
-    parser.add_argument("--runs", type=int, default=1, metavar="N",
+                        "(default: ./recordings/<date-time>)")
+    parser.add_argument("--runs", type=int_at_least(0), default=1, metavar="N",
                         help="exit after N runs have ended (default 1; 0: until Ctrl-C/SIGTERM)")
     parser.add_argument("--model", action="append", default=None, metavar="SPEC",
                         help="estimator to rerun offline for runs that use it (repeatable; "
@@ -370,13 +366,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
     add_transport_args(parser)
-
-
-def default_run_dir() -> Path:
-    import nodes
-
-    root = Path(nodes.__file__).resolve().parents[1] / "recordings"
-    return root / time.strftime("%Y%m%d-%H%M%S")
 
 
 def serve(transport: Transport, ev: Evaluator, stop: StopFlag, runs: int = 0,
@@ -406,11 +395,12 @@ def serve(transport: Transport, ev: Evaluator, stop: StopFlag, runs: int = 0,
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.runs < 0:
-        raise UserError(f"bad --runs {args.runs}: must be >= 0")
-    resolver = (ModelResolver(args.model) if args.model
-                else ModelResolver([*SHIPPED, "coulomb", "ekf"], skip_missing=True))
-    out_dir = Path(args.out) if args.out else default_run_dir()
+    try:
+        resolver = (ModelResolver(args.model) if args.model
+                    else ModelResolver(list(ESTIMATOR_SPECS), skip_missing=True))
+    except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
+        raise UserError(f"bad --model: {exc}") from None
+    out_dir = Path(args.out) if args.out else paths.new_run_dir()
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="evaluator") as transport:
         ev = Evaluator(out_dir, resolver, transport.name, record=not args.no_record,

@@ -1,31 +1,35 @@
 """Regenerate a run's report.md and PNG figures from its summary.json and .rrd recordings.
 
-RUN is a run folder (recordings/<run>) or a run name under the recordings folder; without
-RUN the newest run is used. Nothing is re-run: the report holds the paper's Table 5 replica
-(simulation vs HIL, MSPE and MAPE, the paper's values beside), the link counts (received, lost,
-duplicates, late, latency), models, git commit, transport and pacing, and per layout x dataset
-the figures of SOC and absolute error (paper Figs. 11-14) and of current and voltage with
-their moving averages (Figs. 9-10).
+RUN is a run folder (recordings/<run>) or a run name under ./recordings; without RUN the newest
+run is used. Nothing is re-run: the report holds the paper's Table 5 replica (simulation vs HIL,
+MSPE and MAPE, the paper's values beside), the link counts (received, lost, duplicates, late,
+latency), models, git commit, transport and pacing, and per layout x dataset the figures of SOC
+and absolute error (paper Figs. 11-14) and of current and voltage with their moving averages
+(Figs. 9-10; they need matplotlib, the ``[report]`` extra). ``--update-readme FILE`` also
+writes the run's Table 5 into the results block of FILE (the project's README).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import logging
-import math
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from nodes.evaluator.summary import SummaryRow, as_float, load_summary, norm_dataset, norm_layout
+
 log = logging.getLogger(__name__)
 
 REPORT_NAME = "report.md"
 
-#: The paper's Table 5 (HIL assessment), SOC errors as fractions; None = not available here.
-#: MAPE is the paper's maximum absolute SOC error (eq. 9).
+#: The paper's Table 5 (HIL assessment), SOC errors as fractions (MSPE in fraction²).
+#: MAPE is the paper's maximum absolute SOC error (eq. 9). See ../shared/paper-table5.md.
 PAPER_TABLE5: dict[tuple[str, str], dict[str, float | None]] = {
     ("layout1", "test_a"): {"mspe": None, "mape": 0.0146},
     ("layout1", "test_b"): {"mspe": None, "mape": 0.0164},
@@ -33,19 +37,11 @@ PAPER_TABLE5: dict[tuple[str, str], dict[str, float | None]] = {
     ("layout2", "test_b"): {"mspe": None, "mape": 0.0068},
 }
 
+#: the README's results block, between these two lines
+README_BEGIN = "<!-- results:begin"
+README_END = "<!-- results:end -->"
 
-def norm_layout(name: Any) -> str:
-    """``"Layout 1"``, ``"layout_1"``, ``1`` -> ``"layout1"``; other names lower-cased."""
-    s = str(name).strip().lower()
-    m = re.fullmatch(r"(?:layout)?[\s_-]*(\d+)", s)
-    return f"layout{m.group(1)}" if m else s.split(":", 1)[0]
-
-
-def norm_dataset(name: Any) -> str:
-    """``"test A"``, ``"test_a"``, ``"A"`` -> ``"test_a"``; other names lower-cased."""
-    s = str(name).strip().lower()
-    m = re.fullmatch(r"(?:test)?[\s_-]*([ab])", s)
-    return f"test_{m.group(1)}" if m else s
+Key = tuple[str, str]
 
 
 def _label_layout(layout: str) -> str:
@@ -58,34 +54,26 @@ def _label_dataset(dataset: str) -> str:
     return f"test {m.group(1).upper()}" if m else dataset
 
 
-def _num(value: Any) -> float | None:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
 def fmt_pct(value: Any, digits: int = 2) -> str:
     """A fraction as percent (``0.0146`` -> ``1.46 %``); ``n/a`` when missing."""
-    x = _num(value)
+    x = as_float(value)
     return "n/a" if x is None else f"{100.0 * x:.{digits}f} %"
 
 
 def fmt_mspe(value: Any) -> str:
     """MSPE (fraction squared) in scientific notation; ``n/a`` when missing."""
-    x = _num(value)
+    x = as_float(value)
     return "n/a" if x is None else f"{x:.2e}"
 
 
 def fmt_int(value: Any) -> str:
-    x = _num(value)
+    x = as_float(value)
     return "n/a" if x is None else f"{int(x):,}"
 
 
 def fmt_ms(value: Any) -> str:
     """A duration with 3 significant digits (whole numbers from 100 up); ``n/a`` when missing."""
-    x = _num(value)
+    x = as_float(value)
     if x is None:
         return "n/a"
     return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.3g}"
@@ -102,29 +90,27 @@ def _table(header: list[str], rows: list[list[str]], align: str | None = None) -
     return "\n".join(lines)
 
 
-def load_summary(run_dir: Path) -> dict:
-    """``run_dir/summary.json`` as a dict (``{"runs": []}`` if absent)."""
-    path = Path(run_dir) / "summary.json"
-    if not path.is_file():
-        return {"runs": []}
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"bad summary {path}: {exc}") from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"bad summary {path}: expected a JSON object, got {type(data).__name__}")
-    runs = data.get("runs", [])
-    data["runs"] = [r for r in runs if isinstance(r, dict)] if isinstance(runs, list) else []
-    return data
+@dataclass
+class ReportInput:
+    """What a report is made of: the summary, the recordings and the figures drawn."""
+
+    run_dir: Path
+    info: dict
+    grouped: dict[Key, dict[str, SummaryRow]]
+    recordings: dict[Key, tuple[Path, dict]] = field(default_factory=dict)
+    figs: dict[Key, list[tuple[str, str]]] = field(default_factory=dict)
+    figures_note: str | None = None
+
+    @property
+    def keys(self) -> list[Key]:
+        return sorted(set(self.grouped) | set(self.recordings))
 
 
-def _group_runs(summary: dict) -> dict[tuple[str, str], dict[str, dict]]:
-    """(layout, dataset) -> mode ("sim"/"hil") -> summary entry."""
-    out: dict[tuple[str, str], dict[str, dict]] = {}
-    for entry in summary["runs"]:
-        key = (norm_layout(entry.get("layout", "?")), norm_dataset(entry.get("dataset", "?")))
-        mode = str(entry.get("mode", "hil")).lower()
-        out.setdefault(key, {})[mode] = entry
+def group_rows(rows: list[SummaryRow]) -> dict[Key, dict[str, SummaryRow]]:
+    """(layout, dataset) -> mode ("sim"/"hil") -> row (the last one of each wins)."""
+    out: dict[Key, dict[str, SummaryRow]] = {}
+    for row in rows:
+        out.setdefault(row.key, {})[row.mode] = row
     return out
 
 
@@ -150,7 +136,7 @@ def _recordings(run_dir: Path) -> dict[tuple[str, str], tuple[Path, dict]]:
 
 def _metrics_from_recording(cols: dict, estimate: str) -> dict | None:
     """soc_metrics of ``soc/<estimate>`` against the reference, over the samples both have."""
-    from nodes.evaluator.metrics import soc_metrics
+    from nodes.metrics import soc_metrics
 
     if "soc/reference" not in cols or f"soc/{estimate}" not in cols:
         return None
@@ -164,248 +150,207 @@ def _metrics_from_recording(cols: dict, estimate: str) -> dict | None:
     return soc_metrics(ref[i_ref], est[i_est])
 
 
-def _sort_key(key: tuple[str, str]) -> tuple:
-    return (key[0], key[1])
+def have_matplotlib() -> bool:
+    return importlib.util.find_spec("matplotlib") is not None
 
 
-def write_report(run_dir: Path) -> Path:
-    """Write ``run_dir/report.md`` and its PNG figures from summary.json and the .rrd files.
-
-    Missing keys of the summary (see the HIL rig issue for its format) are shown as ``n/a``;
-    a layout x dataset without a summary entry gets its metrics from the recording itself.
-    Returns the path of report.md.
-    """
-    from nodes.evaluator import figures
+def _draw_figures(rep: ReportInput) -> None:
+    """Figures per recording; metrics missing from the summary are taken from the recording."""
     from nodes.evaluator.recorder import DEFAULT_MA_WINDOW, read_columns
 
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise FileNotFoundError(f"no run folder {run_dir}")
-    summary = load_summary(run_dir)
-    grouped = _group_runs(summary)
-    recordings = _recordings(run_dir)
-    if not grouped and not recordings:
-        raise FileNotFoundError(
-            f"nothing to report in {run_dir}: no summary.json and no .rrd files"
-        )
-
-    figs: dict[tuple[str, str], list[tuple[str, str]]] = {}
-    for key in sorted(recordings, key=_sort_key):
-        path, props = recordings[key]
+    draw = have_matplotlib()
+    if not draw:
+        rep.figures_note = ("Figures need matplotlib: `pip install 'soc-hil[report]'`, then "
+                            "`soc-hil report RUN`.")
+    for key in sorted(rep.recordings):
+        path, props = rep.recordings[key]
         try:
             cols = read_columns(path)
         except Exception as exc:
             log.warning("cannot read %s: %s", path, exc)
             continue
-        series = {e: (c[1], c[2]) for e, c in cols.items()}
-        title = f"{_label_layout(key[0])}, {_label_dataset(key[1])}"
-        stem = f"{key[0]}_{key[1]}"
-        soc_png = figures.soc_figure(series, run_dir / f"fig_soc_{stem}.png", title=title)
-        sig_png = figures.signals_figure(
-            series,
-            run_dir / f"fig_signals_{stem}.png",
-            title=title,
-            ma_window=int(props.get("ma_window", DEFAULT_MA_WINDOW)),
-        )
-        figs[key] = [
-            (f"SOC and absolute error, {title}", soc_png.name),
-            (f"current and voltage with moving averages, {title}", sig_png.name),
-        ]
+        if draw:
+            from nodes.evaluator import figures
+
+            series = {e: (c[1], c[2]) for e, c in cols.items()}
+            title = f"{_label_layout(key[0])}, {_label_dataset(key[1])}"
+            stem = f"{key[0]}_{key[1]}"
+            soc_png = figures.soc_figure(series, rep.run_dir / f"fig_soc_{stem}.png", title=title)
+            sig_png = figures.signals_figure(
+                series, rep.run_dir / f"fig_signals_{stem}.png", title=title,
+                ma_window=int(props.get("ma_window", DEFAULT_MA_WINDOW)))
+            rep.figs[key] = [
+                (f"SOC and absolute error, {title}", soc_png.name),
+                (f"current and voltage with moving averages, {title}", sig_png.name),
+            ]
         for mode in ("sim", "hil"):
-            entry = grouped.setdefault(key, {}).get(mode)
-            if entry is None or _num(entry.get("mape")) is None:
+            row = rep.grouped.setdefault(key, {}).get(mode)
+            if row is None or row.mape is None:
                 m = _metrics_from_recording(cols, mode)
                 if m is not None:
-                    merged = dict(entry or {}, layout=key[0], dataset=key[1], mode=mode)
-                    merged.update(m, from_recording=True)
-                    grouped[key][mode] = merged
+                    base = row or SummaryRow(key[0], key[1], mode)
+                    rep.grouped[key][mode] = base.with_metrics(m, from_recording=True)
 
-    text = _render(run_dir, summary, grouped, recordings, figs)
+
+def write_report(run_dir: Path) -> Path:
+    """Write ``run_dir/report.md`` and its PNG figures from summary.json and the .rrd files.
+
+    Missing figures of the summary are shown as ``n/a``; a layout x dataset without a summary
+    row gets its metrics from the recording itself. Returns the path of report.md.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"no run folder {run_dir}")
+    info, rows = load_summary(run_dir)
+    rep = ReportInput(run_dir, info, group_rows(rows), _recordings(run_dir))
+    if not rep.grouped and not rep.recordings:
+        raise FileNotFoundError(
+            f"nothing to report in {run_dir}: no summary.json and no .rrd files"
+        )
+    _draw_figures(rep)
     out = run_dir / REPORT_NAME
-    out.write_text(text, encoding="utf-8")
+    out.write_text(render(rep), encoding="utf-8")
     log.info("report written: %s", out)
     return out
 
 
-def _render(run_dir, summary, grouped, recordings, figs) -> str:
-    keys = sorted(set(grouped) | set(recordings), key=_sort_key)
-    runs = summary["runs"]
-    transports = sorted({str(r["transport"]) for r in runs if r.get("transport")})
-    if summary.get("transport") and not transports:
-        transports = [str(summary["transport"])]
-    lines: list[str] = [f"# soc-hil run `{summary.get('run') or run_dir.name}`", ""]
-
-    info = [
-        ["git commit", f"`{summary['git_commit']}`" if summary.get("git_commit") else "n/a"],
-        ["transport", ", ".join(transports) or "n/a"],
-        ["pacing", str(summary.get("pace") or "n/a")],
-    ]
-    shown = ("runs", "run", "git_commit", "pace", "models", "transport", "plant", "datasets")
-    for k, v in summary.items():
-        if k not in shown and not isinstance(v, dict | list):
-            info.append([str(k), str(v)])
-    datasets = summary.get("datasets")
-    if isinstance(datasets, dict):
-        for name, where in datasets.items():
-            info.append([f"dataset {_label_dataset(norm_dataset(name))}", f"`{where}`"])
-    lines += [_table(["run", "value"], info), ""]
-
-    lines += ["## Table 5: simulation vs HIL", ""]
-    rows = []
-    for key in keys:
-        sim, hil = grouped.get(key, {}).get("sim", {}), grouped.get(key, {}).get("hil", {})
-        paper = PAPER_TABLE5.get(key, {})
-        ident = hil.get("identical_to_sim")
-        rows.append(
-            [
-                _label_layout(key[0]),
-                _label_dataset(key[1]),
-                fmt_mspe(sim.get("mspe")),
-                fmt_mspe(hil.get("mspe")),
-                fmt_mspe(paper.get("mspe")),
-                fmt_pct(sim.get("mape")),
-                fmt_pct(hil.get("mape")),
-                fmt_pct(paper.get("mape")),
-                "n/a" if ident is None else ("yes" if ident else "no"),
-            ]
-        )
-    lines += [
-        _table(
-            [
-                "layout",
-                "dataset",
-                "MSPE sim",
-                "MSPE HIL",
-                "MSPE paper",
-                "MAPE sim",
-                "MAPE HIL",
-                "MAPE paper",
-                "HIL = sim bit for bit",
-            ],
-            rows,
-            "llrrrrrrc",
-        ),
-        "",
-        "MSPE = mean squared SOC error (SOC as a fraction, paper eq. 8); MAPE = maximum absolute "
-        "SOC error (paper eq. 9). Paper values: its Table 5; n/a where not available.",
-        "",
-    ]
-    if any(e.get("from_recording") for g in grouped.values() for e in g.values()):
-        lines += ["Entries missing from summary.json were computed from the recordings.", ""]
-
-    lines += ["### Other accuracy figures", ""]
-    rows = []
-    for key in keys:
-        for mode in ("sim", "hil"):
-            e = grouped.get(key, {}).get(mode)
-            if e:
-                rows.append(
-                    [
-                        _label_layout(key[0]),
-                        _label_dataset(key[1]),
-                        mode.upper() if mode == "hil" else mode,
-                        fmt_pct(e.get("rmse"), 3),
-                        fmt_pct(e.get("mae"), 3),
-                        fmt_int(e.get("samples")),
-                    ]
-                )
-    lines += [_table(["layout", "dataset", "mode", "RMSE", "MAE", "samples"], rows, "lllrrr"), ""]
-
-    lines += ["## Link: loss, duplicates, deadline misses, latency", ""]
-    rows = []
-    for key in keys:
-        e = grouped.get(key, {}).get("hil")
-        if not e:
-            continue
-        lat = e.get("latency_ms") if isinstance(e.get("latency_ms"), dict) else {}
-        rows.append(
-            [
-                _label_layout(key[0]),
-                _label_dataset(key[1]),
-                str(e.get("transport", "n/a")),
-                fmt_int(e.get("samples")),
-                fmt_int(e.get("received")),
-                fmt_int(e.get("lost")),
-                fmt_int(e.get("duplicates")),
-                fmt_int(e.get("late")),
-                fmt_ms(lat.get("p50")),
-                fmt_ms(lat.get("p99")),
-                fmt_ms(lat.get("max")),
-                fmt_ms(e.get("compute_us_p50")),
-            ]
-        )
-    if rows:
-        lines += [
-            _table(
-                [
-                    "layout",
-                    "dataset",
-                    "transport",
-                    "samples",
-                    "received",
-                    "lost",
-                    "duplicates",
-                    "late",
-                    "latency p50 [ms]",
-                    "p99 [ms]",
-                    "max [ms]",
-                    "compute p50 [µs]",
-                ],
-                rows,
-                "lllrrrrrrrrr",
-            ),
-            "",
-            "late = estimates later than one sample period (deadline misses, realtime pacing); "
-            "latency = per-sample delay of the HIL estimate as the evaluator measures it.",
-            "",
-        ]
-    else:
-        lines += ["No HIL runs in summary.json.", ""]
-    lines += _plant_section(summary.get("plant"))
-
-    lines += ["## Models", ""]
-    models = summary.get("models")
-    model_ids = sorted({str(r["model"]) for r in runs if r.get("model")})
-    if isinstance(models, dict) and models:
-        for name, value in models.items():
-            lines.append(f"- **{name}**: {_inline(value)}")
-    elif isinstance(models, list) and models:
-        lines += [f"- {_inline(v)}" for v in models]
-    elif not model_ids:
-        lines.append("- n/a")
-    if model_ids:
-        lines += [
-            "",
-            "Artifact ids answering the HIL runs: " + ", ".join(f"`{m}`" for m in model_ids),
-        ]
-    lines.append("")
-
-    lines += ["## Figures", ""]
-    if not figs:
-        lines += ["No recordings in this run.", ""]
-    for key in sorted(figs, key=_sort_key):
-        lines.append(f"### {_label_layout(key[0])}, {_label_dataset(key[1])}")
-        lines.append("")
-        for caption, name in figs[key]:
-            lines += [f"![{caption}]({name})", ""]
-
-    lines += ["## Recordings", ""]
-    if recordings:
-        for key in sorted(recordings, key=_sort_key):
-            p = recordings[key][0]
-            lines.append(f"- `{p.name}` ({p.stat().st_size / 1e6:.1f} MB)")
-        lines += [
-            "",
-            f"Open them with `soc-hil view {run_dir}` or `rerun {run_dir}/*.rrd`.",
-            "",
-        ]
-    else:
-        lines += ["None.", ""]
+def render(rep: ReportInput) -> str:
+    """report.md as text, section by section."""
+    lines: list[str] = [f"# soc-hil run `{rep.info.get('run') or rep.run_dir.name}`", ""]
+    for section in (_run_section, _table5_section, _accuracy_section, _link_section,
+                    _plant_section, _models_section, _figures_section, _recordings_section):
+        lines += section(rep)
     return "\n".join(lines)
 
 
-def _plant_section(plant: Any) -> list[str]:
+def _run_section(rep: ReportInput) -> list[str]:
+    info = rep.info
+    transports = sorted({r.transport for g in rep.grouped.values() for r in g.values()
+                         if r.transport})
+    if info.get("transport") and not transports:
+        transports = [str(info["transport"])]
+    rows = [
+        ["git commit", f"`{info['git_commit']}`" if info.get("git_commit") else "n/a"],
+        ["transport", ", ".join(transports) or "n/a"],
+        ["pacing", str(info.get("pace") or "n/a")],
+    ]
+    shown = ("run", "git_commit", "pace", "models", "transport", "plant", "datasets")
+    rows += [[str(k), str(v)] for k, v in info.items()
+             if k not in shown and not isinstance(v, dict | list)]
+    datasets = info.get("datasets")
+    if isinstance(datasets, dict):
+        rows += [[f"dataset {_label_dataset(norm_dataset(name))}", f"`{where}`"]
+                 for name, where in datasets.items()]
+    return [_table(["run", "value"], rows), ""]
+
+
+def _table5_section(rep: ReportInput) -> list[str]:
+    rows = []
+    for key in rep.keys:
+        sim = rep.grouped.get(key, {}).get("sim")
+        hil = rep.grouped.get(key, {}).get("hil")
+        paper = PAPER_TABLE5.get(key, {})
+        ident = hil.identical_to_sim if hil else None
+        rows.append([
+            _label_layout(key[0]), _label_dataset(key[1]),
+            fmt_mspe(sim and sim.mspe), fmt_mspe(hil and hil.mspe), fmt_mspe(paper.get("mspe")),
+            fmt_pct(sim and sim.mape), fmt_pct(hil and hil.mape), fmt_pct(paper.get("mape")),
+            "n/a" if ident is None else ("yes" if ident else "no"),
+        ])
+    header = ["layout", "dataset", "MSPE sim", "MSPE HIL", "MSPE paper", "MAPE sim", "MAPE HIL",
+              "MAPE paper", "HIL = sim bit for bit"]
+    out = [
+        "## Table 5: simulation vs HIL", "",
+        _table(header, rows, "llrrrrrrc"), "",
+        "MSPE = mean squared SOC error (SOC as a fraction, paper eq. 8); MAPE = maximum absolute "
+        "SOC error (paper eq. 9). Paper values: its Table 5; n/a where not available.", "",
+    ]
+    if any(r.from_recording for g in rep.grouped.values() for r in g.values()):
+        out += ["Entries missing from summary.json were computed from the recordings.", ""]
+    return out
+
+
+def _accuracy_section(rep: ReportInput) -> list[str]:
+    rows = []
+    for key in rep.keys:
+        for mode in ("sim", "hil"):
+            e = rep.grouped.get(key, {}).get(mode)
+            if e:
+                rows.append([_label_layout(key[0]), _label_dataset(key[1]),
+                             mode.upper() if mode == "hil" else mode, fmt_pct(e.rmse, 3),
+                             fmt_pct(e.mae, 3), fmt_int(e.samples)])
+    header = ["layout", "dataset", "mode", "RMSE", "MAE", "samples"]
+    return ["### Other accuracy figures", "", _table(header, rows, "lllrrr"), ""]
+
+
+def _link_section(rep: ReportInput) -> list[str]:
+    rows = []
+    for key in rep.keys:
+        e = rep.grouped.get(key, {}).get("hil")
+        if not e:
+            continue
+        lat = e.latency_ms
+        rows.append([
+            _label_layout(key[0]), _label_dataset(key[1]), str(e.transport or "n/a"),
+            fmt_int(e.samples), fmt_int(e.received), fmt_int(e.lost), fmt_int(e.duplicates),
+            fmt_int(e.late), fmt_ms(lat.get("p50")), fmt_ms(lat.get("p99")),
+            fmt_ms(lat.get("max")), fmt_ms(e.compute_us_p50),
+        ])
+    out = ["## Link: loss, duplicates, deadline misses, latency", ""]
+    if not rows:
+        return out + ["No HIL runs in summary.json.", ""]
+    header = ["layout", "dataset", "transport", "samples", "received", "lost", "duplicates",
+              "late", "latency p50 [ms]", "p99 [ms]", "max [ms]", "compute p50 [µs]"]
+    return out + [
+        _table(header, rows, "lllrrrrrrrrr"), "",
+        "late = estimates later than one sample period (deadline misses, realtime pacing); "
+        "latency = per-sample delay of the HIL estimate as the evaluator measures it.", "",
+    ]
+
+
+def _models_section(rep: ReportInput) -> list[str]:
+    out = ["## Models", ""]
+    models = rep.info.get("models")
+    model_ids = sorted({r.model for g in rep.grouped.values() for r in g.values() if r.model})
+    if isinstance(models, dict) and models:
+        out += [f"- **{name}**: {_inline(value)}" for name, value in models.items()]
+    elif isinstance(models, list) and models:
+        out += [f"- {_inline(v)}" for v in models]
+    elif not model_ids:
+        out.append("- n/a")
+    if model_ids:
+        out += ["", "Artifact ids answering the HIL runs: "
+                + ", ".join(f"`{m}`" for m in model_ids)]
+    return [*out, ""]
+
+
+def _figures_section(rep: ReportInput) -> list[str]:
+    out = ["## Figures", ""]
+    if rep.figures_note:
+        out += [rep.figures_note, ""]
+    elif not rep.figs:
+        out += ["No recordings in this run.", ""]
+    for key in sorted(rep.figs):
+        out += [f"### {_label_layout(key[0])}, {_label_dataset(key[1])}", ""]
+        for caption, name in rep.figs[key]:
+            out += [f"![{caption}]({name})", ""]
+    return out
+
+
+def _recordings_section(rep: ReportInput) -> list[str]:
+    out = ["## Recordings", ""]
+    if not rep.recordings:
+        return out + ["None.", ""]
+    for key in sorted(rep.recordings):
+        p = rep.recordings[key][0]
+        out.append(f"- `{p.name}` ({p.stat().st_size / 1e6:.1f} MB)")
+    d = rep.run_dir
+    return out + ["", f"Open them with `soc-hil view {d}` or `rerun {d}/*.rrd`.", ""]
+
+
+def _plant_section(rep: ReportInput) -> list[str]:
     """The plant peers' own counts (sent, resent, throughput, round trip), if in the summary."""
+    plant = rep.info.get("plant")
     if not isinstance(plant, list) or not any(isinstance(p, dict) for p in plant):
         return []
     rows = []
@@ -448,18 +393,79 @@ def _inline(value: Any) -> str:
     return f"`{value}`"
 
 
+def text_table5(rows: list[SummaryRow]) -> str:
+    """The paper's Table 5 as fixed-width text (the demo prints it; the README shows it)."""
+    by = {(r.key, r.mode): r for r in rows}
+    head = (f"{'layout':8} {'dataset':8} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
+            f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms")
+    lines = [head, "-" * len(head)]
+    empty = SummaryRow("", "", "")
+    for key in sorted({r.key for r in rows}):
+        sim, hil = by.get((key, "sim"), empty), by.get((key, "hil"), empty)
+        paper = PAPER_TABLE5.get(key, {})
+        p50, p99 = hil.latency_ms.get("p50"), hil.latency_ms.get("p99")
+        lat_text = f"{p50:.3f}/{p99:.3f}" if p50 is not None and p99 is not None else "-"
+        lost = "-" if hil.lost is None else hil.lost
+        late = "-" if hil.late is None else hil.late
+        lines.append(
+            f"{key[0]:8} {key[1]:8} {fmt_mspe(sim.mspe):>10} {fmt_pct(sim.mape):>9}"
+            f" {fmt_mspe(hil.mspe):>10} {fmt_pct(hil.mape):>9}"
+            f" {fmt_pct(paper.get('mape')):>10}  {str(hil.identical_to_sim):9}"
+            f" {lost:>5} {late:>5}  {lat_text}")
+    return "\n".join(lines)
+
+
+def readme_block(run_dir: Path, rows: list[SummaryRow], info: dict) -> str:
+    """The README's results block (markers included) for a run."""
+    what = ", ".join(str(x) for x in (info.get("transport"), info.get("pace")) if x)
+    return "\n".join([
+        f"{README_BEGIN} (generated by: soc-hil report RUN --update-readme README.md; "
+        "do not edit) -->",
+        f"Run `{info.get('run') or Path(run_dir).name}` (commit `{info.get('git_commit') or 'n/a'}`"
+        f"{', ' + what if what else ''}):",
+        "",
+        "```",
+        text_table5(rows),
+        "```",
+        README_END,
+    ])
+
+
+def update_readme(readme: Path, run_dir: Path) -> Path:
+    """Replace the results block of ``readme`` with ``run_dir``'s Table 5."""
+    readme = Path(readme)
+    text = readme.read_text(encoding="utf-8")
+    begin, end = text.find(README_BEGIN), text.find(README_END)
+    if begin < 0 or end < begin:
+        raise ValueError(f"{readme}: no results block ({README_BEGIN} ... {README_END})")
+    info, rows = load_summary(run_dir)
+    if not rows:
+        raise ValueError(f"{run_dir}: no summary rows to put in {readme}")
+    block = readme_block(run_dir, rows, info)
+    readme.write_text(text[:begin] + block + text[end + len(README_END):], encoding="utf-8")
+    return readme
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     from nodes.evaluator.view import add_run_args
 
     add_run_args(parser, "run folder or run name")
+    parser.add_argument("--update-readme", type=Path, default=None, metavar="FILE",
+                        help="also write the run's Table 5 into FILE's results block")
 
 
 def run(args: argparse.Namespace) -> int:
+    from nodes.errors import UserError
     from nodes.evaluator.view import resolve_run
 
-    target = resolve_run(args.run, args.recordings)
-    if target.is_file():
-        target = target.parent
-    out = write_report(target)
-    print(out)
+    try:
+        target = resolve_run(args.run, args.recordings)
+        if target.is_file():
+            target = target.parent
+        out = write_report(target)
+        print(out)
+        if args.update_readme is not None:
+            print(update_readme(args.update_readme, target))
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
     return 0

@@ -17,28 +17,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+from nodes import paths
+from nodes.errors import UserError
+
 log = logging.getLogger(__name__)
 
-#: where runs are written, relative to the working directory
-DEFAULT_ROOT = Path("recordings")
-
-
-def _repo_recordings() -> Path:
-    import nodes
-
-    return Path(nodes.__file__).resolve().parents[1] / "recordings"
-
-
 def recordings_roots(root: Path | None = None) -> list[Path]:
-    """Where runs are looked for: ``root`` if given, else ./recordings and the repository's."""
-    if root is not None:
-        return [Path(root)]
-    roots = [DEFAULT_ROOT, _repo_recordings()]
-    unique = []
-    for r in roots:
-        if r.is_dir() and all(r.resolve() != u.resolve() for u in unique):
-            unique.append(r)
-    return unique or [DEFAULT_ROOT]
+    """Where runs are looked for: ``root`` if given, else ./recordings."""
+    return [Path(root) if root is not None else paths.recordings_dir()]
 
 
 def _is_run(path: Path) -> bool:
@@ -112,7 +98,7 @@ def add_run_args(parser: argparse.ArgumentParser, what: str) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="folder holding the runs (default: ./recordings and the project's recordings/)",
+        help="folder holding the runs (default: ./recordings)",
     )
 
 
@@ -127,8 +113,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    target = resolve_run(args.run, args.recordings)
-    files = run_files(target)
+    try:
+        target = resolve_run(args.run, args.recordings)
+        files = run_files(target)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
     cmd = viewer_command(files)
     for f in files:
         print(f)

@@ -9,13 +9,19 @@ import argparse
 import time
 from pathlib import Path
 
+from nodes import paths
+from nodes.argtypes import int_at_least
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--out", type=Path, default=Path("data"), help="output folder (default: data)"
+        "--out", type=Path, default=paths.data_dir(), help="output folder (default: ./data)"
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the current-sensor error (default: 0)"
+        "--seed",
+        type=int_at_least(0),
+        default=0,
+        help="seed of the current-sensor error (default: 0)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -23,11 +29,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from nodes.plant.datasets import generate
 
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     t0 = time.perf_counter()
-    paths = generate(args.out, seed=args.seed, progress=not args.no_progress)
-    for name, path in paths.items():
+    written = generate(args.out, seed=args.seed, progress=not args.no_progress)
+    for name, path in written.items():
         print(f"{name}: {path}")
     print(f"generated in {time.perf_counter() - t0:.2f} s")
     return 0

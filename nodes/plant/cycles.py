@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
-from importlib import resources
 
 import numpy as np
+
+from nodes import paths
 
 CYCLE_NAMES = ("udds", "hwfet", "us06", "wltc_3a", "wltc_3b")
 
@@ -37,7 +38,7 @@ def load_cycle(name: str) -> DriveCycle:
     if name not in CYCLE_NAMES:
         raise ValueError(f"unknown drive cycle {name!r}; known: {', '.join(CYCLE_NAMES)}")
     # utf-8-sig drops the BOM of the WLTC files; splitlines() copes with CRLF
-    text = resources.files("nodes.plant").joinpath("data", f"{name}.csv").read_text("utf-8-sig")
+    text = paths.cycle_file(name).read_text("utf-8-sig")
     lines = [ln for ln in text.splitlines() if ln.strip()]
     header = [h.strip() for h in lines[0].split(",")]
     try:

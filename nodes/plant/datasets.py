@@ -18,11 +18,12 @@ import json
 import logging
 import numbers
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from nodes.dataset import write_csv
 from nodes.plant.cycles import load_cycle, resample
 from nodes.plant.pack import PackModel, PackParams, default_pack_params
 from nodes.plant.sensor import CurrentSensorParams, measure_current
@@ -33,18 +34,6 @@ log = logging.getLogger(__name__)
 DATASET_NAMES = ("train", "test_a", "test_b")
 SAMPLE_PERIOD_S = 0.1
 AMBIENT_C = 25.0
-COLUMNS = (
-    "time_s",
-    "current_A",
-    "current_true_A",
-    "voltage_V",
-    "temperature_C",
-    "soc",
-    "speed_mps",
-    "mode",
-)
-REQUIRED_COLUMNS = COLUMNS[:6]
-_FORMATS = ("{:.1f}", "{:.3f}", "{:.6f}", "{:.5f}", "{:.4f}", "{:.12f}", "{:.3f}", "{:d}")
 
 
 @dataclass(frozen=True)
@@ -94,35 +83,6 @@ PROFILES: dict[str, Profile] = {
 }
 
 
-@dataclass(frozen=True, eq=False)
-class Dataset:
-    """A dataset as numpy arrays of shape (n,); ``current_A`` is the sensor reading."""
-
-    name: str
-    time_s: np.ndarray
-    current_A: np.ndarray
-    current_true_A: np.ndarray
-    voltage_V: np.ndarray
-    temperature_C: np.ndarray
-    soc: np.ndarray
-    extra: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
-
-    @property
-    def n(self) -> int:
-        return int(self.time_s.size)
-
-    @property
-    def sample_period_s(self) -> float:
-        # rounded: the CSV's decimal times make the raw differences off by ~1e-14
-        return round(float(np.median(np.diff(self.time_s))), 9) if self.n > 1 else SAMPLE_PERIOD_S
-
-    def initial_soc(self, capacity_Ah: float = 25.0) -> float:
-        """SOC at t = time_s[0] - sample period, before the first row's current flowed."""
-        return float(
-            self.soc[0] + self.current_true_A[0] * self.sample_period_s / (3600.0 * capacity_Ah)
-        )
-
-
 def _profile_inputs(profile: Profile, dt_s: float):
     speed, accel, grade, modes, targets = [], [], [], [], []
     for seg in profile.segments:
@@ -158,7 +118,7 @@ def simulate_profile(
 ) -> dict[str, np.ndarray]:
     """Drive ``profile`` with the vehicle + energy management in closed loop with the pack.
 
-    Returns the dataset columns (:data:`COLUMNS`) and ``flags`` as arrays of shape (n,).
+    Returns the dataset columns (``nodes.dataset.COLUMNS``) and ``flags`` as arrays of shape (n,).
     """
     params = pack_params or default_pack_params()
     ems = EnergyManagement(vehicle)
@@ -207,16 +167,6 @@ def simulate_profile(
         "mode": mode.astype(np.int64),
         "flags": flags,
     }
-
-
-def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    """Write the dataset columns (:data:`COLUMNS`) as CSV with a header row."""
-    fmt = ",".join(_FORMATS)
-    cols = [columns[c].tolist() for c in COLUMNS]
-    lines = [",".join(COLUMNS)]
-    lines.extend(fmt.format(*row) for row in zip(*cols, strict=True))
-    Path(path).write_text("\n".join(lines) + "\n")
-    return Path(path)
 
 
 def generate(out_dir: Path, seed: int = 0, progress: bool = True) -> dict[str, Path]:
@@ -277,22 +227,3 @@ def generate(out_dir: Path, seed: int = 0, progress: bool = True) -> dict[str, P
             log.info("wrote %s (%d samples)", paths[name], cols["time_s"].size)
     (out_dir / "datasets.json").write_text(json.dumps(meta, indent=1) + "\n")
     return paths
-
-
-def load_csv(path) -> Dataset:
-    """Read a dataset CSV (header row with at least :data:`REQUIRED_COLUMNS`)."""
-    path = Path(path)
-    with path.open() as fh:
-        header = [h.strip() for h in fh.readline().split(",")]
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing)}")
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    if data.shape[0] == 0:
-        raise ValueError(f"{path}: no data rows")
-    cols = {h: np.ascontiguousarray(data[:, k]) for k, h in enumerate(header)}
-    for c in REQUIRED_COLUMNS:
-        if not np.all(np.isfinite(cols[c])):
-            raise ValueError(f"{path}: non-finite value in column {c}")
-    extra = {h: v for h, v in cols.items() if h not in REQUIRED_COLUMNS}
-    return Dataset(path.stem, *(cols[c] for c in REQUIRED_COLUMNS), extra=extra)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from nodes.dataset import REQUIRED_COLUMNS, Dataset
 from nodes.plant.cycles import CYCLE_NAMES
 from nodes.plant.datasets import Profile, Segment, simulate_profile
 from nodes.plant.vehicle import MODES
@@ -17,13 +18,11 @@ def run_from_cycle(
     soc0: float | None = None,
     seed: int = 0,
     limit: int | None = None,
-):
-    """Simulate ``cycle`` (10 Hz, 25 degC) in ``strategy`` ("cd" | "cs") as a ``peer.Run``.
+) -> Dataset:
+    """Simulate ``cycle`` (10 Hz, 25 degC) in ``strategy`` ("cd" | "cs") as a run.
 
     A charge-sustaining run holds SOC near ``soc0``. ``limit`` keeps the first samples.
     """
-    from nodes.plant.peer import Run
-
     if cycle not in CYCLE_NAMES:
         raise ValueError(f"unknown drive cycle {cycle!r}; known: {', '.join(CYCLE_NAMES)}")
     if strategy not in MODES:
@@ -35,13 +34,8 @@ def run_from_cycle(
         raise ValueError(f"limit={limit!r} must be >= 1")
     profile = Profile(f"{cycle}_{strategy}", soc0, (Segment(cycle, strategy, soc0),))
     cols = simulate_profile(profile, seed)
-    sl = slice(None, limit)
-    return Run(
-        name=profile.name,
-        time_s=cols["time_s"][sl],
-        current_A=cols["current_A"][sl],
-        current_true_A=cols["current_true_A"][sl],
-        voltage_V=cols["voltage_V"][sl],
-        temperature_C=cols["temperature_C"][sl],
-        soc=cols["soc"][sl],
-    )
+    return Dataset(
+        profile.name,
+        *(cols[c] for c in REQUIRED_COLUMNS),
+        extra={"speed_mps": cols["speed_mps"], "mode": cols["mode"]},
+    ).head(limit)

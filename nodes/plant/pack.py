@@ -31,15 +31,15 @@ import json
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
-from importlib import resources
 from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
 
+from nodes import paths
+
 GAS_CONSTANT_J_PER_MOL_K = 8.314462618
 KELVIN = 273.15
-TABLES_FILE = "cell_tables.json"
 
 
 class PackFlag(enum.IntFlag):
@@ -147,7 +147,7 @@ class PackParams:
 
 def load_cell_tables() -> dict:
     """The shipped LG 18650HG2 cell tables (``data/cell_tables.json``) as a dict."""
-    text = resources.files("nodes.plant").joinpath("data", TABLES_FILE).read_text()
+    text = paths.tables_file().read_text()
     return json.loads(text)
 
 

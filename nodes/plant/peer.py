@@ -32,6 +32,8 @@ import numpy as np
 from tqdm import tqdm
 
 from codec.messages import Decoder, Estimate, Measurement, Reference, RunControl, encode
+from nodes.argtypes import existing_file, fraction, int_at_least, pace, positive_float
+from nodes.dataset import Dataset, load_csv
 from nodes.errors import UserError
 from nodes.runtime import (
     CpuLatencyQos,
@@ -47,28 +49,6 @@ from nodes.transport import Transport, add_transport_args, open_transport
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class Run:
-    """One run's series, shape (n,) each; positive current = discharge."""
-
-    name: str
-    time_s: np.ndarray
-    current_A: np.ndarray  # what the current sensor reports
-    current_true_A: np.ndarray
-    voltage_V: np.ndarray
-    temperature_C: np.ndarray
-    soc: np.ndarray  # reference
-
-    @property
-    def n(self) -> int:
-        return int(self.time_s.size)
-
-    @property
-    def sample_period_s(self) -> float:
-        """Median time step: the same rule the offline runner applies to the first sample."""
-        return float(np.median(np.diff(self.time_s)))
-
-
 def wire_name(text: str) -> str:
     """`text` as a wire string: printable ASCII (others become '_'), at most MAX_STR_LEN."""
     from codec.messages import MAX_STR_LEN
@@ -76,21 +56,9 @@ def wire_name(text: str) -> str:
     return "".join(c if c.isascii() and c.isprintable() else "_" for c in text)[:MAX_STR_LEN]
 
 
-def run_from_csv(path: str | Path, limit: int | None = None) -> Run:
-    """A dataset CSV (see `nodes.plant.datasets`) as a run; `limit` keeps its first samples."""
-    from nodes.plant.datasets import load_csv
-
-    ds = load_csv(path)
-    sl = slice(None, limit)
-    return Run(
-        name=wire_name(Path(path).stem),
-        time_s=ds.time_s[sl],
-        current_A=ds.current_A[sl],
-        current_true_A=ds.current_true_A[sl],
-        voltage_V=ds.voltage_V[sl],
-        temperature_C=ds.temperature_C[sl],
-        soc=ds.soc[sl],
-    )
+def run_from_csv(path: str | Path, limit: int | None = None) -> Dataset:
+    """A dataset CSV (see `nodes.dataset`) as a run; `limit` keeps its first samples."""
+    return load_csv(path).head(limit)
 
 
 @dataclass
@@ -119,7 +87,7 @@ class RunSender:
     sent from the calling thread on a deadline schedule.
     """
 
-    def __init__(self, transport: Transport, run: Run) -> None:
+    def __init__(self, transport: Transport, run: Dataset) -> None:
         self.run = run
         self._pub = {s: transport.publisher(s) for s in ("reference", "measurement")}
         self._decoder = Decoder(Estimate)
@@ -218,7 +186,7 @@ class RunSender:
                 self._progress.wait_for(lambda: self.answered(self.sent - 1), timeout_s)
 
 
-def publish_run(transport: Transport, run: Run, *, pace: Pace, initial_soc: float | None = None,
+def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: float | None = None,
                 run_id: str | None = None, lockstep_timeout_s: float = 1.0, retries: int = 5,
                 wait_s: float = 30.0, stop: StopFlag | None = None,
                 progress: bool = True, expect_evaluator: bool = True) -> dict:
@@ -245,7 +213,7 @@ def publish_run(transport: Transport, run: Run, *, pace: Pace, initial_soc: floa
             raise UserError(f"no {role} alive on rig {transport.rig!r} within {wait_s:g} s")
 
     def control(event: str, seq: int) -> None:
-        msg = RunControl(seq=seq, event=event, run_id=run_id, dataset=run.name, samples=run.n,
+        msg = RunControl(seq=seq, event=event, run_id=run_id, dataset=wire_name(run.name), samples=run.n,
                          sample_period_s=run.sample_period_s, initial_soc=soc0)
         # Control messages are rare and a lost one stalls a UDP run: send each three times
         # (receivers ignore repeats of the same run_id/event).
@@ -254,7 +222,7 @@ def publish_run(transport: Transport, run: Run, *, pace: Pace, initial_soc: floa
 
     control("start", 0)
     t_start = time.perf_counter()
-    bar = tqdm(total=run.n, desc=f"{run.name} ({pace})", unit="sample", disable=not progress,
+    bar = tqdm(total=run.n, desc=f"{run.name} ({pace})", unit="sample", disable=None if progress else True,
                leave=False, mininterval=0.25)
     try:
         if pace.lockstep:
@@ -272,34 +240,36 @@ def publish_run(transport: Transport, run: Run, *, pace: Pace, initial_soc: floa
     stats = sender.stats
     stats.answered = int(np.isfinite(sender.arrival_s).sum())
     result = stats.as_dict((sender.arrival_s - sender.sent_s) * 1e6)
-    result.update(run_id=run_id, dataset=run.name, pace=str(pace), transport=transport.name)
+    result.update(run_id=run_id, dataset=wire_name(run.name), pace=str(pace), transport=transport.name)
     return result
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", metavar="CSV", help="replay a dataset CSV (soc-hil datasets)")
+    src.add_argument("--data", type=existing_file, metavar="CSV",
+                     help="replay a dataset CSV (soc-hil datasets)")
     src.add_argument("--cycle", metavar="NAME",
                      help="simulate the pack live over a drive cycle (udds, hwfet, us06, "
                      "wltc_3a, wltc_3b)")
     parser.add_argument("--strategy", choices=("cd", "cs"), default="cs",
                         help="--cycle energy management: charge-depleting or charge-sustaining")
-    parser.add_argument("--soc0", type=float, default=None, metavar="X",
+    parser.add_argument("--soc0", type=fraction, default=None, metavar="X",
                         help="--cycle: true initial SOC of the pack (default: the strategy's)")
-    parser.add_argument("--seed", type=int, default=0, help="--cycle: sensor-error seed")
-    parser.add_argument("--pace", default="realtime",
+    parser.add_argument("--seed", type=int_at_least(0), default=0,
+                        help="--cycle: sensor-error seed")
+    parser.add_argument("--pace", type=pace, default=Pace.parse("realtime"),
                         help="realtime (default, 10 Hz) | Nx (e.g. 20x) | lockstep")
-    parser.add_argument("--initial-soc", type=float, default=None, metavar="X",
+    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
                         help="stored SOC announced to the estimator (default: the true initial "
                         "SOC of the run)")
-    parser.add_argument("--limit", type=int, default=None, metavar="N",
+    parser.add_argument("--limit", type=int_at_least(2), default=None, metavar="N",
                         help="send only the first N samples")
     parser.add_argument("--run-id", default=None, help="run identifier (default: random)")
-    parser.add_argument("--lockstep-timeout-s", type=float, default=1.0, metavar="S",
+    parser.add_argument("--lockstep-timeout-s", type=positive_float, default=1.0, metavar="S",
                         help="lockstep: resend a measurement unanswered after S seconds (1.0)")
-    parser.add_argument("--retries", type=int, default=5, metavar="N",
+    parser.add_argument("--retries", type=int_at_least(0), default=5, metavar="N",
                         help="lockstep: resends of a measurement before it counts as lost")
-    parser.add_argument("--wait-s", type=float, default=30.0, metavar="S",
+    parser.add_argument("--wait-s", type=positive_float, default=30.0, metavar="S",
                         help="how long to wait for the estimator and evaluator to subscribe")
     parser.add_argument("--stats-json", default=None, metavar="PATH",
                         help="write the plant's statistics (round trips, rate) as JSON")
@@ -311,33 +281,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_transport_args(parser)
 
 
-def _run_from_args(args: argparse.Namespace) -> Run:
-    if args.limit is not None and args.limit < 2:
-        raise UserError(f"bad --limit {args.limit}: need at least 2 samples")
+def _run_from_args(args: argparse.Namespace) -> Dataset:
     if args.data:
-        if not Path(args.data).is_file():
-            raise UserError(f"--data {args.data!r}: no such file (make one with soc-hil datasets)")
-        return run_from_csv(args.data, args.limit)
+        try:
+            return run_from_csv(args.data, args.limit)
+        except ValueError as exc:
+            raise UserError(f"bad --data: {exc}") from None
+    from nodes.plant.cycles import CYCLE_NAMES
     from nodes.plant.live import run_from_cycle
 
+    if args.cycle not in CYCLE_NAMES:
+        raise UserError(f"bad --cycle {args.cycle!r}: known cycles are {', '.join(CYCLE_NAMES)}")
     return run_from_cycle(args.cycle, args.strategy, soc0=args.soc0, seed=args.seed,
                           limit=args.limit)
 
 
 def run(args: argparse.Namespace) -> int:
-    pace = Pace.parse(args.pace)
-    for name in ("lockstep_timeout_s", "wait_s"):
-        if not getattr(args, name) > 0:
-            raise UserError(f"bad --{name.replace('_', '-')} {getattr(args, name)}: must be > 0")
-    if args.retries < 0:
-        raise UserError(f"bad --retries {args.retries}: must be >= 0")
-    if args.initial_soc is not None and not 0.0 <= args.initial_soc <= 1.0:
-        raise UserError(f"bad --initial-soc {args.initial_soc}: must be in 0..1")
     plant_run = _run_from_args(args)
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="plant") as transport:
         write_ready_file(args.ready_file)
-        stats = publish_run(transport, plant_run, pace=pace, initial_soc=args.initial_soc,
+        stats = publish_run(transport, plant_run, pace=args.pace, initial_soc=args.initial_soc,
                             run_id=args.run_id, lockstep_timeout_s=args.lockstep_timeout_s,
                             retries=args.retries, wait_s=args.wait_s, stop=stop,
                             progress=not args.no_progress,

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from codec.keys import DEFAULT_RIG, validate_rig
+from nodes.errors import UserError
 from nodes.transport.base import Transport
 
 TRANSPORTS = ("zenoh", "udp")
@@ -192,16 +193,19 @@ def open_transport(args: argparse.Namespace, role: str) -> Transport:
     another name, which gets no UDP defaults). Use it as a context manager."""
     kind = getattr(args, "transport", "zenoh")
     rig = getattr(args, "rig", DEFAULT_RIG)
-    if kind == "zenoh":
-        from nodes.transport.zenoh import ZenohTransport
+    if kind not in TRANSPORTS:
+        raise UserError(f"bad --transport {kind!r}: expected one of {', '.join(TRANSPORTS)}")
+    try:
+        if kind == "zenoh":
+            from nodes.transport.zenoh import ZenohTransport
 
-        return ZenohTransport(zenoh_config_from_args(args), rig=rig)
-    if kind == "udp":
+            return ZenohTransport(zenoh_config_from_args(args), rig=rig)
         from nodes.transport.udp import UdpTransport
 
         listen, peers = udp_config_from_args(args, role)
         return UdpTransport(listen, peers, rig=rig)
-    raise ValueError(f"unknown transport {kind!r}; expected one of {list(TRANSPORTS)}")
+    except (ValueError, OSError) as exc:  # a bad address, config file or a port in use
+        raise UserError(f"cannot open the {kind} transport: {exc}") from None
 
 
 def transport_args(args: argparse.Namespace) -> list[str]:

@@ -1,0 +1,135 @@
+"""The one dataset type of soc-hil: a run's series as arrays, and its CSV form.
+
+Row k holds the state at ``time_s[k]``, after the current of row k flowed for one step from the
+state of row k − 1. ``current_A`` is what the current sensor reports (positive = discharge),
+``current_true_A`` the pack current, ``soc`` the reference (fraction 0..1).
+
+One sample-period rule for everything (plant pacing, the run's start message, the offline
+runner, training): the step of sample k is ``time_s[k] − time_s[k−1]``; the first sample, and
+the nominal period, take the median of the steps (:func:`sample_period_s`).
+
+numpy only: the plant writes these files, the evaluator and training read them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "COLUMNS",
+    "REQUIRED_COLUMNS",
+    "Dataset",
+    "load_csv",
+    "sample_dt_s",
+    "sample_period_s",
+    "write_csv",
+]
+
+COLUMNS = (
+    "time_s",
+    "current_A",
+    "current_true_A",
+    "voltage_V",
+    "temperature_C",
+    "soc",
+    "speed_mps",
+    "mode",
+)
+REQUIRED_COLUMNS = COLUMNS[:6]
+_FORMATS = ("{:.1f}", "{:.3f}", "{:.6f}", "{:.5f}", "{:.4f}", "{:.12f}", "{:.3f}", "{:d}")
+
+
+def sample_period_s(time_s) -> float:
+    """Nominal sample period [s] of a time axis, shape (n,), n ≥ 2: the median step."""
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    if t.size < 2:
+        raise ValueError(f"time_s needs at least 2 samples to know the sample period, got {t.size}")
+    return float(np.median(np.diff(t)))
+
+
+def sample_dt_s(time_s) -> np.ndarray:
+    """Per-sample step [s], shape (n,): the differences, the first one the median period."""
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    dt = np.empty_like(t)
+    dt[0] = sample_period_s(t)
+    dt[1:] = np.diff(t)
+    return dt
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """A dataset or a run as numpy arrays of shape (n,); ``extra`` holds other columns."""
+
+    name: str
+    time_s: np.ndarray
+    current_A: np.ndarray
+    current_true_A: np.ndarray
+    voltage_V: np.ndarray
+    temperature_C: np.ndarray
+    soc: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    @property
+    def n(self) -> int:
+        return int(self.time_s.size)
+
+    @property
+    def sample_period_s(self) -> float:
+        """Nominal sample period [s] (:func:`sample_period_s`)."""
+        return sample_period_s(self.time_s)
+
+    def initial_soc(self, capacity_Ah: float = 25.0) -> float:
+        """SOC one sample period before ``time_s[0]``, before the first row's current flowed."""
+        return float(
+            self.soc[0] + self.current_true_A[0] * self.sample_period_s / (3600.0 * capacity_Ah)
+        )
+
+    def head(self, limit: int | None) -> Dataset:
+        """The first ``limit`` samples (all of them for ``None``)."""
+        if limit is None:
+            return self
+        sl = slice(None, int(limit))
+        cols = {c: getattr(self, c)[sl] for c in REQUIRED_COLUMNS}
+        return replace(self, **cols, extra={k: v[sl] for k, v in self.extra.items()})
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Every column by name (the required ones and ``extra``)."""
+        return {**{c: getattr(self, c) for c in REQUIRED_COLUMNS}, **self.extra}
+
+
+def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
+    """Write the dataset columns (:data:`COLUMNS`) as CSV with a header row."""
+    fmt = ",".join(_FORMATS)
+    cols = [columns[c].tolist() for c in COLUMNS]
+    lines = [",".join(COLUMNS)]
+    lines.extend(fmt.format(*row) for row in zip(*cols, strict=True))
+    Path(path).write_text("\n".join(lines) + "\n")
+    return Path(path)
+
+
+def load_csv(path) -> Dataset:
+    """Read a dataset CSV (header row with at least :data:`REQUIRED_COLUMNS`).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file and the
+    column for a missing column, no rows or a non-finite value.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"dataset not found: {path}")
+    with path.open() as fh:
+        header = [h.strip() for h in fh.readline().split(",")]
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {', '.join(missing)}")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    if data.shape[0] == 0:
+        raise ValueError(f"{path}: no data rows")
+    cols = {h: np.ascontiguousarray(data[:, k]) for k, h in enumerate(header)}
+    for c in REQUIRED_COLUMNS:
+        if not np.all(np.isfinite(cols[c])):
+            raise ValueError(f"{path}: non-finite value in column {c}")
+    extra = {h: v for h, v in cols.items() if h not in REQUIRED_COLUMNS}
+    return Dataset(path.stem, *(cols[c] for c in REQUIRED_COLUMNS), extra=extra)

@@ -1,0 +1,66 @@
+"""Run an SOC estimator offline ("simulation") over a dataset and print its accuracy.
+
+Metrics as the paper defines them: MSPE = mean squared error (eq. 8), MAPE = maximum absolute
+error (eq. 9), plus RMSE and MAE; SOC as a fraction. The estimator starts from --initial-soc
+(default: the dataset's first reference SOC); with a wrong start, the time until the estimate
+is within the tolerance of the reference for good is reported too. For a NARX network, the
+closed loop linearised along the reference path is reported as well: the time constant with
+which it pulls an error back and the offset it settles at.
+
+  soc-hil evaluate --model layout2 --data data/test_a.csv
+  soc-hil evaluate --model ekf --data data/test_b.csv --initial-soc 0.7 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from nodes.argtypes import existing_file, fraction, positive_float
+from nodes.errors import UserError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", required=True, metavar="SPEC",
+                        help="model artifact path, or coulomb | ekf | layout1 | layout2")
+    parser.add_argument("--data", type=existing_file, required=True, metavar="CSV",
+                        help="dataset CSV (soc-hil datasets)")
+    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
+                        help="initial SOC (fraction) the estimator starts from "
+                             "(default: the first reference SOC)")
+    parser.add_argument("--tolerance", type=positive_float, default=0.02, metavar="X",
+                        help="error band [fraction] of the recovery time (default 0.02)")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object (keys mspe, mape, rmse, mae, samples, …)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from nodes.dataset import load_csv
+    from nodes.evaluator.offline import evaluate
+
+    try:
+        ds = load_csv(args.data)
+    except ValueError as exc:
+        raise UserError(f"bad --data: {exc}") from None
+    try:
+        res = evaluate(args.model, ds, args.initial_soc, args.tolerance)
+    except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
+        raise UserError(f"bad --model {args.model!r}: {exc}") from None
+    res["data"] = str(args.data)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    rec = res["recovery_s"]
+    print(f"model     {res['model']} ({res['model_id']})")
+    print(f"data      {res['data']} ({res['samples']} samples), initial SOC "
+          f"{res['initial_soc']:.4f} (error {res['initial_error']:+.4f})")
+    print(f"MSPE      {res['mspe']:.3e}")
+    print(f"MAPE      {100 * res['mape']:.3f} %  (max |error|)")
+    print(f"RMSE      {100 * res['rmse']:.3f} %")
+    print(f"MAE       {100 * res['mae']:.3f} %")
+    print(f"recovery  {'never' if rec is None else f'{rec:.1f} s'} "
+          f"(|error| ≤ {100 * res['tolerance']:g} % for good)")
+    if "loop_time_constant_s" in res:
+        print(f"loop      time constant {res['loop_time_constant_s']:.0f} s, settles at "
+              f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)")
+    return 0

@@ -1,0 +1,55 @@
+"""Offline ("simulation") evaluation of an SOC estimator over a dataset: the numbers, no I/O.
+
+Metrics as the paper defines them (``nodes.metrics``): MSPE (eq. 8), MAPE = maximum absolute
+error (eq. 9), RMSE and MAE, SOC as a fraction. With a wrong start, the time until the estimate
+stays within the tolerance is reported too; for a NARX network, the closed loop linearised
+along the reference path (``nodes.estimator.narx.loop_diagnostics``).
+"""
+
+from __future__ import annotations
+
+import math
+
+
+from nodes.dataset import Dataset
+from nodes.estimator import make_estimator, run_offline
+from nodes.estimator.narx import NarxEstimator, loop_diagnostics
+from nodes.metrics import recovery_time_s, soc_metrics
+
+__all__ = ["evaluate", "estimate_series"]
+
+
+def estimate_series(spec: str, ds: Dataset, initial_soc: float | None = None):
+    """(estimator, SOC estimates of shape (n,)) of estimator ``spec`` run over ``ds``."""
+    est = make_estimator(spec)
+    soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
+    soc = run_offline(est, ds.current_A, ds.voltage_V, ds.temperature_C, ds.time_s, soc0)
+    return est, soc
+
+
+def evaluate(spec: str, ds: Dataset, initial_soc: float | None = None,
+             tolerance: float = 0.02) -> dict:
+    """Metrics of estimator ``spec`` over ``ds``, started from ``initial_soc`` (default: the
+    first reference SOC). Keys: mspe, mape, rmse, mae, samples, model, model_id, data,
+    initial_soc, initial_error, recovery_s (None: never), tolerance; loop_* for a NARX."""
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
+    soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
+    est, soc_est = estimate_series(spec, ds, soc0)
+    out = soc_metrics(ds.soc, soc_est)
+    rec = recovery_time_s(ds.time_s, ds.soc, soc_est, tolerance)
+    out.update({
+        "model": est.name,
+        "model_id": est.model_id,
+        "data": ds.name,
+        "initial_soc": soc0,
+        "initial_error": soc0 - float(ds.soc[0]),
+        "recovery_s": rec if math.isfinite(rec) else None,
+        "tolerance": tolerance,
+    })
+    if isinstance(est, NarxEstimator):
+        out.update(loop_diagnostics(est.model, ds.current_A, ds.voltage_V, ds.temperature_C,
+                                    ds.soc, ds.sample_period_s))
+    return out
+
+
