@@ -7,52 +7,36 @@ name, so concurrent test runs on one machine cannot hear each other.
 
 from __future__ import annotations
 
-import threading
-import time
-import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
-from codec import Decoder
-
-
-def unique_rig() -> str:
-    return f"test-{uuid.uuid4().hex[:12]}"
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 10.0, poll_s: float = 0.002):
-    """Poll `predicate` until it holds (True) or `timeout_s` passes (False)."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(poll_s)
-    return True
-
-
-class Collector:
-    """A subscription callback that decodes and keeps every message; `wait(n)` blocks until n."""
-
-    def __init__(self, decoder: Decoder | None = None) -> None:
-        self.decoder = decoder or Decoder()
-        self.messages: list = []
-        self._cond = threading.Condition()
-
-    def __call__(self, payload: bytes) -> None:
-        msg = self.decoder.decode(payload)  # DecodeError propagates: the transport counts it
-        with self._cond:
-            self.messages.append(msg)
-            self._cond.notify_all()
-
-    def wait(self, n: int, timeout_s: float = 10.0) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: len(self.messages) >= n, timeout_s)
+from tests.helpers import Inbox, unique_rig, wait_until
 
 
 @pytest.fixture
-def collector() -> Callable[..., Collector]:
-    return Collector
+def collector() -> Callable[..., Inbox]:
+    return Inbox
+
+
+@pytest.fixture(scope="session")
+def dataset_dir(tmp_path_factory) -> Path:
+    """The default-seed datasets (train, test_a, test_b), generated once per test session."""
+    from nodes.plant.datasets import generate
+
+    out = tmp_path_factory.mktemp("data")
+    generate(out, seed=0, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def datasets(dataset_dir) -> dict:
+    """name -> `nodes.dataset.Dataset` of :func:`dataset_dir` (read-only: do not modify)."""
+    from nodes.dataset import load_csv
+    from nodes.plant.datasets import DATASET_NAMES
+
+    return {name: load_csv(dataset_dir / f"{name}.csv") for name in DATASET_NAMES}
 
 
 @pytest.fixture

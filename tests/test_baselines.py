@@ -48,11 +48,13 @@ def test_ekf_tracks_and_recovers_from_a_wrong_start():
     t, i, v, temp, soc = _drive()
     ekf = EkfEstimator()
     good = run_offline(ekf, i, v, temp, t, soc[0])
-    assert soc_metrics(soc, good)["mape"] < 0.005
+    # its own model (HPPC rest OCV, one R per temperature) is not the plant's: ~1.4 % off here
+    assert soc_metrics(soc, good)["mape"] < 0.02
     wrong = run_offline(ekf, i, v, temp, t, soc[0] - 0.1)
-    rec = recovery_time_s(t, soc, wrong, 0.02)
-    assert rec < 60.0
-    assert np.max(np.abs(wrong - soc)[t > 120.0]) < 0.005
+    rec = recovery_time_s(t, soc, wrong, 0.03)
+    assert rec < 120.0
+    # a wrong start is forgotten: the filter joins the run that started right
+    assert np.max(np.abs(wrong - good)[t > 300.0]) < 0.002
     coulomb = run_offline(make_estimator("coulomb"), i, v, temp, t, soc[0] - 0.1)
     assert np.min(np.abs(coulomb - soc)) > 0.09  # coulomb counting never recovers
 
@@ -70,3 +72,47 @@ def test_ekf_holds_on_non_finite_input():
         assert a.step(i[k], v[k], temp[k], 0.1) == b.step(i[k], v[k], temp[k], 0.1)
     with pytest.raises(ValueError, match="voltage_noise_V"):
         EkfEstimator(voltage_noise_V=-1.0)
+
+
+def test_ekf_model_is_its_own_not_the_plants():
+    from nodes.estimator.ekf import load_ekf_params
+    from nodes.plant.pack import default_pack_params, ocv_V
+
+    p = load_ekf_params()
+    assert p.capacity_Ah == 25.0 and 25.0 in p.temperatures_C
+    k = p.temperatures_C.index(25.0)
+    assert 8 <= len(p.ocv_soc[k]) <= 20  # a dozen rest points, not a 101-point table
+    ocv, r0, _r1, _tau = p.tables([0.3, 0.5, 0.7], [25.0])
+    plant = np.asarray(ocv_V(default_pack_params(), np.array([0.3, 0.5, 0.7]), 25.0))
+    assert np.all(np.abs(ocv[0] - plant) < 0.5)  # the same cell ...
+    assert np.max(np.abs(ocv[0] - plant)) > 1e-3  # ... identified otherwise
+    assert np.all(r0[0] == r0[0][0])  # one R0 per temperature
+
+
+def test_ekf_parameter_file_errors_name_the_key(tmp_path):
+    import json
+
+    from nodes import paths
+    from nodes.estimator.ekf import load_ekf_params
+
+    d = json.loads(paths.ekf_params_file().read_text())
+    del d["r0_ohm"]
+    bad = tmp_path / "ekf.json"
+    bad.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="r0_ohm"):
+        load_ekf_params(bad)
+
+
+@pytest.mark.timeout(120)
+def test_shipped_ekf_parameters_are_reproduced_from_the_cell_data(tmp_path):
+    from pathlib import Path
+
+    from nodes import paths
+    from training.identify_ekf import main
+
+    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "lg_hg2"
+    if not data.is_dir():
+        pytest.skip("LG HG2 raw data (../shared/data/lg_hg2) not here")
+    out = tmp_path / "ekf_cell.json"
+    assert main(["--data", str(data), "--out", str(out)]) == 0
+    assert out.read_text() == paths.ekf_params_file().read_text()

@@ -8,28 +8,21 @@ import numpy as np
 import pytest
 
 from nodes.cli import main as cli_main
-from nodes.plant.datasets import (
-    DATASET_NAMES,
-    PROFILES,
-    REQUIRED_COLUMNS,
-    generate,
-    load_csv,
-)
+from nodes.dataset import REQUIRED_COLUMNS, load_csv
+from nodes.plant.datasets import DATASET_NAMES, PROFILES, generate
 from nodes.plant.sensor import CurrentSensorParams
 
 pytestmark = pytest.mark.timeout(60)
 
 
-@pytest.fixture(scope="module")
-def ds_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds")
-    generate(out, seed=0, progress=False)
-    return out
+@pytest.fixture
+def ds_dir(dataset_dir):
+    return dataset_dir
 
 
-@pytest.fixture(scope="module")
-def ds(ds_dir):
-    return {name: load_csv(ds_dir / f"{name}.csv") for name in DATASET_NAMES}
+@pytest.fixture
+def ds(datasets):
+    return datasets
 
 
 def test_files_and_header(ds_dir):
@@ -45,7 +38,7 @@ def test_train_length_and_sample_period(ds):
     assert train.n == 75_320
     assert train.time_s[0] == pytest.approx(0.1) and train.time_s[-1] == pytest.approx(7532.0)
     for d in ds.values():
-        assert d.sample_period_s == 0.1
+        assert d.sample_period_s == pytest.approx(0.1, abs=1e-12)
         np.testing.assert_allclose(np.diff(d.time_s), 0.1, atol=1e-9)
 
 

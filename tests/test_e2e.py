@@ -15,19 +15,15 @@ import pytest
 from nodes.estimator import make_estimator, run_offline
 from nodes.evaluator.recorder import read_columns, verify_rrd
 from nodes.launcher import LocalRig, Peer
-from nodes.plant.datasets import load_csv
-from tests.conftest import wait_until
+from nodes.dataset import load_csv
+from tests.helpers import wait_until
 
 CLI = [sys.executable, "-m", "nodes.cli"]
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    from nodes.plant.datasets import generate
-
-    out = tmp_path_factory.mktemp("data")
-    generate(out, seed=0, progress=False)
-    return out
+@pytest.fixture
+def data_dir(dataset_dir):
+    return dataset_dir
 
 
 def soc_hil(*args, timeout=240):

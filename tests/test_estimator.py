@@ -5,17 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from nodes.estimator import make_estimator, models_dir, run_offline
+from nodes import paths
+from nodes.estimator import make_estimator, run_offline
 from nodes.metrics import recovery_time_s, soc_metrics
-
-
-@pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
-    from nodes.plant.datasets import generate, load_csv
-
-    out = tmp_path_factory.mktemp("data")
-    paths = generate(out, seed=0, progress=False)
-    return {name: load_csv(p) for name, p in paths.items()} | {"_dir": out}
 
 
 def _run(spec, ds, soc0=None):
@@ -53,7 +45,7 @@ def test_shipped_artifacts_are_what_the_training_code_computes(datasets):
 
     ds = datasets["test_b"]
     for layout in (1, 2):
-        model = load_model(models_dir() / f"layout{layout}.json")
+        model = load_model(paths.model_file(f"layout{layout}"))
         assert model.arch.layout == layout
         assert model.arch.hidden == (11 if layout == 1 else 6)
         assert model.training["data"]["samples"] == 75320
@@ -72,10 +64,10 @@ def test_estimators_do_not_share_state():
 
 
 @pytest.mark.timeout(60)
-def test_evaluate_command_json(datasets, capsys):
+def test_evaluate_command_json(datasets, dataset_dir, capsys):
     from nodes.cli import main
 
-    path = datasets["_dir"] / "test_b.csv"
+    path = dataset_dir / "test_b.csv"
     assert main(["evaluate", "--model", "coulomb", "--data", str(path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert {"mspe", "mape", "rmse", "mae", "samples"} <= set(res)
@@ -89,7 +81,7 @@ def test_evaluate_command_json(datasets, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["evaluate", "--model", "ekf", "--data", str(path),
                  "--initial-soc", "1.5"]) == 2
-    assert "initial_soc" in capsys.readouterr().err
+    assert "argument --initial-soc: '1.5' must be in 0..1" in capsys.readouterr().err
 
 
 @pytest.mark.timeout(120)

@@ -155,7 +155,7 @@ def test_step_before_reset_and_bad_initial_soc():
 def test_importing_the_estimator_package_does_not_import_torch():
     code = (
         "import sys, numpy as np\n"
-        "import nodes.estimator, nodes.estimator.cli, nodes.estimator.narx, nodes.estimator.ekf\n"
+        "import nodes.estimator, nodes.estimator.peer, nodes.estimator.narx, nodes.estimator.ekf\n"
         "from nodes.estimator import make_estimator, run_offline\n"
         "for spec in ('coulomb', 'ekf', 'layout1', 'layout2'):\n"
         "    e = make_estimator(spec); e.reset(0.5); e.step(1.0, 52.0, 25.0, 0.1)\n"

@@ -22,15 +22,6 @@ from nodes.runtime import Pace, StopFlag
 N_SAMPLES = 1500
 
 
-@pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
-    from nodes.plant.datasets import generate
-
-    out = tmp_path_factory.mktemp("data")
-    generate(out, seed=0, progress=False)
-    return out
-
-
 class Peers:
     """Estimator and evaluator serving in threads; `plant(run, pace)` sends a run."""
 
@@ -48,7 +39,7 @@ class Peers:
         ]
         for t in self.threads:
             t.start()
-        from tests.conftest import wait_until
+        from tests.helpers import wait_until
 
         assert wait_until(lambda: est_ready.exists() and eval_ready.exists(), 10)
 
@@ -85,10 +76,10 @@ def check_lossless(summary, run, model="coulomb"):
 
 
 @pytest.mark.timeout(60)
-def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(zenoh_transports, datasets,
+def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(zenoh_transports, dataset_dir,
                                                                       tmp_path):
     est_t, eval_t, plant_t = zenoh_transports(3)
-    run = run_from_csv(datasets / "test_a.csv", limit=N_SAMPLES)
+    run = run_from_csv(dataset_dir / "test_a.csv", limit=N_SAMPLES)
     peers = Peers(est_t, eval_t, plant_t, tmp_path)
     stats = peers.plant(run)
     summary = peers.finish()
@@ -97,10 +88,10 @@ def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(zenoh_trans
 
 
 @pytest.mark.timeout(60)
-def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(udp_transports, datasets,
+def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(udp_transports, dataset_dir,
                                                                    tmp_path):
     est_t, eval_t, plant_t = (udp_transports(r) for r in ("estimator", "evaluator", "plant"))
-    run = run_from_csv(datasets / "test_b.csv", limit=N_SAMPLES)
+    run = run_from_csv(dataset_dir / "test_b.csv", limit=N_SAMPLES)
     peers = Peers(est_t, eval_t, plant_t, tmp_path)
     stats = peers.plant(run)
     summary = peers.finish()
@@ -109,9 +100,9 @@ def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(udp_transport
 
 
 @pytest.mark.timeout(60)
-def test_paced_run_counts_no_late_estimates_at_50x(zenoh_transports, datasets, tmp_path):
+def test_paced_run_counts_no_late_estimates_at_50x(zenoh_transports, dataset_dir, tmp_path):
     est_t, eval_t, plant_t = zenoh_transports(3)
-    run = run_from_csv(datasets / "test_b.csv", limit=200)
+    run = run_from_csv(dataset_dir / "test_b.csv", limit=200)
     peers = Peers(est_t, eval_t, plant_t, tmp_path)
     stats = peers.plant(run, pace="50x")
     summary = peers.finish()
@@ -182,17 +173,20 @@ def test_estimator_state_is_per_rig():
     assert soc_a == pytest.approx(0.9, abs=1e-4) and soc_b == pytest.approx(0.3, abs=1e-4)
 
 
-def test_plant_rejects_bad_pace():
-    from nodes.errors import UserError
+def test_plant_rejects_bad_pace(capsys):
+    from nodes.cli import main
 
     for bad in ("fast", "0x", "-2x", ""):
-        with pytest.raises(UserError, match="--pace"):
+        with pytest.raises(ValueError, match="pace"):
             Pace.parse(bad)
     assert Pace.parse("20x").speedup == 20.0 and Pace.parse("lockstep").lockstep
+    assert main(["plant", "--cycle", "udds", "--pace", "fast"]) == 2
+    err = capsys.readouterr().err
+    assert "argument --pace: 'fast': expected realtime, lockstep or Nx" in err
 
 
-def test_run_sample_period_comes_from_the_data(datasets):
-    run = run_from_csv(datasets / "test_a.csv", limit=100)
+def test_run_sample_period_comes_from_the_data(dataset_dir):
+    run = run_from_csv(dataset_dir / "test_a.csv", limit=100)
     assert run.sample_period_s == pytest.approx(0.1, abs=1e-9)
     assert np.all(np.diff(run.time_s) > 0)
 

@@ -10,7 +10,7 @@ import pytest
 from codec import MAX_PAYLOAD_BYTES, Decoder, Estimate, Measurement, Reference, RunControl, encode
 from nodes.transport import parse_transport_args, udp_config_from_args, udp_defaults
 from nodes.transport.udp import Addr, UdpTransport, parse_addr
-from tests.conftest import Collector, wait_until
+from tests.helpers import Inbox, wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -26,13 +26,13 @@ def send_raw(data: bytes, target: Addr, source: tuple[str, int] = ("127.0.0.1", 
 def test_all_streams_with_role_defaults(udp_transports):
     plant, estimator, evaluator = (udp_transports(r) for r in ("plant", "estimator", "evaluator"))
     got = {
-        ("estimator", "measurement"): Collector(Decoder(Measurement)),
-        ("estimator", "run"): Collector(Decoder(RunControl)),
-        ("evaluator", "reference"): Collector(Decoder(Reference)),
-        ("evaluator", "estimate"): Collector(Decoder(Estimate)),
-        ("evaluator", "run"): Collector(Decoder(RunControl)),
-        ("evaluator", "measurement"): Collector(Decoder(Measurement)),
-        ("plant", "estimate"): Collector(Decoder(Estimate)),
+        ("estimator", "measurement"): Inbox(Decoder(Measurement)),
+        ("estimator", "run"): Inbox(Decoder(RunControl)),
+        ("evaluator", "reference"): Inbox(Decoder(Reference)),
+        ("evaluator", "estimate"): Inbox(Decoder(Estimate)),
+        ("evaluator", "run"): Inbox(Decoder(RunControl)),
+        ("evaluator", "measurement"): Inbox(Decoder(Measurement)),
+        ("plant", "estimate"): Inbox(Decoder(Estimate)),
     }
     peers = {"plant": plant, "estimator": estimator, "evaluator": evaluator}
     for (role, stream), c in got.items():
@@ -61,7 +61,7 @@ def test_all_streams_with_role_defaults(udp_transports):
 def test_ordered_stream(udp_transports):
     plant = udp_transports("plant", only_to=("estimator",))
     estimator = udp_transports("estimator")
-    got = Collector(Decoder(Measurement))
+    got = Inbox(Decoder(Measurement))
     estimator.subscribe("measurement", got)
     assert plant.wait_for_subscribers("measurement", 5)
     pub = plant.publisher("measurement")
@@ -85,7 +85,7 @@ def test_strangers_are_dropped():
         listen={"measurement": Addr("127.0.0.1", 0)}, peers={"measurement": [source]}
     )
     with estimator:
-        got = Collector(Decoder(Measurement))
+        got = Inbox(Decoder(Measurement))
         estimator.subscribe("measurement", got)
         target = estimator.bound_address("measurement")
         plant = UdpTransport(listen={"measurement": source}, peers={"measurement": [target]})
@@ -106,7 +106,7 @@ def test_strangers_are_dropped():
 
 def test_oversized_and_malformed_datagrams_do_not_kill_the_receiver(udp_transports):
     estimator = udp_transports("estimator")
-    got = Collector(Decoder(Measurement))
+    got = Inbox(Decoder(Measurement))
     estimator.subscribe("measurement", got)
     target = estimator.bound_address("measurement")
     send_raw(b"\x00" * (MAX_PAYLOAD_BYTES + 1), target)
@@ -136,7 +136,7 @@ def test_wait_for_subscribers_probes(udp_transports):
         target=lambda: result.append(plant.wait_for_subscribers("reference", 10))
     )
     waiter.start()
-    got = Collector()
+    got = Inbox()
     evaluator.subscribe("reference", got)
     waiter.join(15)
     assert result == [True]
@@ -254,7 +254,7 @@ def test_open_transport_udp_for_roles(udp_base):
 
     with opened("plant") as plant, opened("evaluator") as evaluator:
         assert (plant.name, evaluator.name) == ("udp", "udp")
-        got = Collector(Decoder(Reference))
+        got = Inbox(Decoder(Reference))
         evaluator.subscribe("reference", got)
         assert evaluator.bound_address("reference") == Addr("127.0.0.1", udp_base + 10)
         assert plant.wait_for_subscribers("reference", 5)

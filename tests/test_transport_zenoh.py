@@ -18,7 +18,7 @@ from nodes.transport import (
     zenoh_mesh_args,
     zenoh_star_args,
 )
-from tests.conftest import Collector, wait_until
+from tests.helpers import Inbox, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -33,7 +33,7 @@ MESSAGES = {
 @pytest.mark.parametrize("stream", list(MESSAGES))
 def test_round_trip_of_each_stream(zenoh_pair, stream):
     a, b = zenoh_pair
-    got = Collector(Decoder.for_stream(stream))
+    got = Inbox(Decoder.for_stream(stream))
     b.subscribe(stream, got)
     assert a.wait_for_subscribers(stream, 10)
     a.publisher(stream).put(encode(MESSAGES[stream]))
@@ -48,7 +48,7 @@ def test_round_trip_of_each_stream(zenoh_pair, stream):
 def test_lossless_burst_with_block(zenoh_pair):
     a, b = zenoh_pair
     n = 20_000
-    got = Collector(Decoder(Measurement))
+    got = Inbox(Decoder(Measurement))
     b.subscribe("measurement", got)
     assert a.wait_for_subscribers("measurement", 10)
     pub = a.publisher("measurement")
@@ -88,7 +88,7 @@ def test_latest_only_delivers_the_newest(zenoh_pair):
 
 def test_bad_payloads_do_not_kill_the_subscriber(zenoh_pair):
     a, b = zenoh_pair
-    got = Collector(Decoder(Measurement))
+    got = Inbox(Decoder(Measurement))
     b.subscribe("measurement", got)
     assert a.wait_for_subscribers("measurement", 10)
     pub = a.publisher("measurement")
@@ -164,7 +164,7 @@ def test_rigs_are_isolated(zenoh_transports):
     )
     try:
         assert wait_until(lambda: len(other.peers()) >= 1)
-        wrong, right = Collector(), Collector()
+        wrong, right = Inbox(), Inbox()
         other.subscribe("measurement", wrong)
         b.subscribe("measurement", right)
         assert a.wait_for_subscribers("measurement", 10)
@@ -200,7 +200,7 @@ def _relay_three(transports):
         est_pub.put(encode(Estimate(m.seq, m.time_s, 0.5, "test", 1.0)))
 
     estimator.subscribe("measurement", answer)
-    got_est, got_ref = Collector(Decoder(Estimate)), Collector(Decoder(Reference))
+    got_est, got_ref = Inbox(Decoder(Estimate)), Inbox(Decoder(Reference))
     evaluator.subscribe("estimate", got_est)
     evaluator.subscribe("reference", got_ref)
     assert plant.wait_for_subscribers("measurement", 10)
@@ -333,7 +333,7 @@ def test_run_is_handled_before_the_samples_that_follow_it(zenoh_pair):
     a, b = zenoh_pair
     handled: set[int] = set()
     early: list[int] = []
-    got = Collector(Decoder(Measurement))
+    got = Inbox(Decoder(Measurement))
     run_dec = Decoder(RunControl)
 
     def on_run(payload: bytes) -> None:

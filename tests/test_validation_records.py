@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from nodes.plant.datasets import load_csv
+from nodes.dataset import load_csv
 from training.validation import VALIDATION_PROFILES, main
 
 
