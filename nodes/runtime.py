@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 
-
 class StopFlag:
     """Set by SIGINT/SIGTERM (when installed in the main thread) or by `set()`."""
 

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 
+from nodes.dataset import load_csv
 from nodes.estimator import make_estimator, run_offline
 from nodes.evaluator.recorder import read_columns, verify_rrd
 from nodes.launcher import LocalRig, Peer
-from nodes.dataset import load_csv
 from tests.helpers import wait_until
 
 CLI = [sys.executable, "-m", "nodes.cli"]
@@ -106,7 +106,7 @@ def test_sigterm_mid_run_leaves_verified_recording_and_summary(data_dir, tmp_pat
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("args, needle", [
-    (["plant", "--data", "x.csv", "--pace", "fast"], "--pace 'fast'"),
+    (["plant", "--cycle", "udds", "--pace", "fast"], "--pace: 'fast'"),
     (["plant", "--data", "/nonexistent.csv"], "/nonexistent.csv"),
     (["estimator", "--model", "nosuchmodel"], "nosuchmodel"),
     (["estimator", "--model", "coulomb", "--rig", "a/b"], "a/b"),
@@ -115,4 +115,6 @@ def test_sigterm_mid_run_leaves_verified_recording_and_summary(data_dir, tmp_pat
 def test_bad_arguments_give_one_line_errors(args, needle):
     proc = soc_hil(*args)
     assert proc.returncode == 2
-    assert needle in proc.stderr and "Traceback" not in proc.stderr
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]  # the error is the last line, after any usage
+    assert last.startswith(f"soc-hil {args[0]}: error: ") and needle in last, proc.stderr

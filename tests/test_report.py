@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from nodes.cli import main
-from nodes.metrics import soc_metrics
 from nodes.evaluator.recorder import RunRecorder, rrd_path
 from nodes.evaluator.report import PAPER_TABLE5, norm_dataset, norm_layout, write_report
 from nodes.evaluator.view import newest_run, resolve_run
+from nodes.metrics import soc_metrics
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -13,9 +14,9 @@ from codec.messages import Decoder, Estimate, Measurement, RunControl, encode
 from nodes.estimator import make_estimator, run_offline
 from nodes.estimator.peer import EstimatorService
 from nodes.estimator.peer import serve as serve_estimator
-from nodes.metrics import soc_metrics
 from nodes.evaluator.peer import Evaluator, ModelResolver
 from nodes.evaluator.peer import serve as serve_evaluator
+from nodes.metrics import soc_metrics
 from nodes.plant.peer import publish_run, run_from_csv
 from nodes.runtime import Pace, StopFlag
 
@@ -25,10 +26,11 @@ N_SAMPLES = 1500
 class Peers:
     """Estimator and evaluator serving in threads; `plant(run, pace)` sends a run."""
 
-    def __init__(self, est_t, eval_t, plant_t, out_dir, model="coulomb", record=False):
+    def __init__(self, est_t, eval_t, plant_t, out_dir, model="coulomb", record=False,
+                 make=make_estimator):
         self.plant_t = plant_t
         self.stop_est, self.stop_eval = StopFlag(), StopFlag()
-        self.service = EstimatorService(model)
+        self.service = EstimatorService(model, make=make)
         self.evaluator = Evaluator(out_dir, ModelResolver([model]), eval_t.name, record=record)
         est_ready, eval_ready = out_dir / "est.ready", out_dir / "eval.ready"
         self.threads = [
@@ -111,6 +113,42 @@ def test_paced_run_counts_no_late_estimates_at_50x(zenoh_transports, dataset_dir
     assert 0.35 < stats["wall_s"] < 5
     assert hil["received"] == run.n
     assert hil["late"] <= hil["received"] and hil["latency_ms"]["p50"] < 100
+
+
+class SlowSteps:
+    """An estimator that sleeps `delay_s` in the step calls numbered in `slow` (from 0)."""
+
+    def __init__(self, inner, slow, delay_s):
+        self.inner, self.slow, self.delay_s, self.calls = inner, set(slow), delay_s, 0
+        self.name, self.model_id = inner.name, inner.model_id
+
+    def reset(self, initial_soc):
+        self.inner.reset(initial_soc)
+
+    def step(self, current_A, voltage_V, temperature_C, dt_s):
+        if self.calls in self.slow:
+            time.sleep(self.delay_s)
+        self.calls += 1
+        return self.inner.step(current_A, voltage_V, temperature_C, dt_s)
+
+
+@pytest.mark.timeout(60)
+def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(zenoh_transports, dataset_dir,
+                                                                 tmp_path):
+    # Real time: one sample per 0.1 s, late = an estimate more than 0.1 s after its reference.
+    # Three steps take 0.13 s: exactly those miss; the sample after each waits only ~0.03 s.
+    est_t, eval_t, plant_t = zenoh_transports(3)
+    run = run_from_csv(dataset_dir / "test_b.csv", limit=40)
+    slow = (5, 17, 30)
+    peers = Peers(est_t, eval_t, plant_t, tmp_path,
+                  make=lambda spec: SlowSteps(make_estimator(spec), slow, 0.13))
+    peers.plant(run, pace="realtime")
+    summary = peers.finish()
+    hil = next(r for r in summary["runs"] if r["mode"] == "hil")
+    assert hil["received"] == run.n and hil["lost"] == 0
+    assert hil["late"] == len(slow)
+    assert hil["latency_ms"]["max"] >= 130.0
+    assert hil["identical_to_sim"] is True  # slow, not wrong
 
 
 def _start(service, run_id="r1", soc0=0.8):

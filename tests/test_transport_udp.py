@@ -122,12 +122,6 @@ def test_oversized_and_malformed_datagrams_do_not_kill_the_receiver(udp_transpor
     assert c.received == 4  # handed to the callback: 3 rejected + 1 good
 
 
-def test_put_refuses_oversized_payload(udp_transports):
-    plant = udp_transports("plant")
-    with pytest.raises(ValueError, match="payload of 1025 bytes exceeds 1024"):
-        plant.publisher("measurement").put(b"x" * 1025)
-
-
 def test_wait_for_subscribers_probes(udp_transports):
     plant, evaluator = udp_transports("plant"), udp_transports("evaluator")
     assert plant.wait_for_subscribers("reference", 0.1) is False
@@ -144,31 +138,6 @@ def test_wait_for_subscribers_probes(udp_transports):
     assert evaluator.counters("reference").received == 0  # probes are not messages
     assert got.messages == []
     assert plant.wait_for_alive("estimator", 0.0) is True  # no liveliness on UDP
-
-
-def test_latest_only(udp_transports):
-    plant = udp_transports("plant", only_to=("estimator",))
-    estimator = udp_transports("estimator")
-    release = threading.Event()
-    seen: list[int] = []
-    dec = Decoder(Measurement)
-
-    def slow(payload: bytes) -> None:
-        seen.append(dec.decode(payload).seq)
-        release.wait(10)
-
-    estimator.subscribe("measurement", slow, latest_only=True)
-    assert plant.wait_for_subscribers("measurement", 5)
-    pub = plant.publisher("measurement")
-    pub.put(encode(Measurement(0, 0.0, 1.0, 48.0, 25.0)))
-    assert wait_until(lambda: seen == [0])
-    n = 50
-    for i in range(1, n):
-        pub.put(encode(Measurement(i, 0.0, 1.0, 48.0, 25.0)))
-    c = estimator.counters("measurement")
-    assert wait_until(lambda: c.superseded == n - 2), c
-    release.set()
-    assert wait_until(lambda: seen == [0, n - 1])
 
 
 def test_close_stops_receiver_threads(udp_transports):

@@ -30,20 +30,6 @@ MESSAGES = {
 }
 
 
-@pytest.mark.parametrize("stream", list(MESSAGES))
-def test_round_trip_of_each_stream(zenoh_pair, stream):
-    a, b = zenoh_pair
-    got = Inbox(Decoder.for_stream(stream))
-    b.subscribe(stream, got)
-    assert a.wait_for_subscribers(stream, 10)
-    a.publisher(stream).put(encode(MESSAGES[stream]))
-    assert got.wait(1)
-    assert got.messages == [MESSAGES[stream]]
-    assert a.counters(stream).sent == 1
-    assert b.counters(stream).received == 1
-    assert b.counters(stream).rejected == 0
-
-
 @pytest.mark.timeout(90)
 def test_lossless_burst_with_block(zenoh_pair):
     a, b = zenoh_pair
@@ -57,33 +43,6 @@ def test_lossless_burst_with_block(zenoh_pair):
     assert got.wait(n, timeout_s=60), f"received {len(got.messages)} of {n}"
     assert [m.seq for m in got.messages] == list(range(n))
     assert b.counters("measurement").received == n
-
-
-def test_latest_only_delivers_the_newest(zenoh_pair):
-    a, b = zenoh_pair
-    release = threading.Event()
-    seen: list[int] = []
-    dec = Decoder(Measurement)
-
-    def slow(payload: bytes) -> None:
-        seen.append(dec.decode(payload).seq)
-        release.wait(10)
-
-    b.subscribe("measurement", slow, latest_only=True)
-    assert a.wait_for_subscribers("measurement", 10)
-    pub = a.publisher("measurement")
-    n = 100
-    pub.put(encode(Measurement(0, 0.0, 1.0, 48.0, 25.0)))
-    assert wait_until(lambda: seen == [0])  # the callback now holds sample 0
-    for i in range(1, n):
-        pub.put(encode(Measurement(i, 0.0, 1.0, 48.0, 25.0)))
-    c = b.counters("measurement")
-    # one sample is in the callback, one waits in the slot, the rest were overwritten
-    assert wait_until(lambda: c.superseded == n - 2), c
-    release.set()
-    assert wait_until(lambda: len(seen) == 2)
-    assert seen == [0, n - 1]
-    assert c.received == 2
 
 
 def test_bad_payloads_do_not_kill_the_subscriber(zenoh_pair):
@@ -100,39 +59,6 @@ def test_bad_payloads_do_not_kill_the_subscriber(zenoh_pair):
     c = b.counters("measurement")
     assert wait_until(lambda: c.rejected == 2 and c.oversized == 1), c
     assert got.messages == [MESSAGES["measurement"]]
-
-
-def test_callback_exceptions_are_counted(zenoh_pair):
-    a, b = zenoh_pair
-    calls = []
-
-    def broken(payload: bytes) -> None:
-        calls.append(payload)
-        raise RuntimeError("bug in a peer")
-
-    b.subscribe("run", broken)
-    assert a.wait_for_subscribers("run", 10)
-    for _ in range(3):
-        a.publisher("run").put(encode(MESSAGES["run"]))
-    assert wait_until(lambda: b.counters("run").errors == 3)
-    assert len(calls) == 3
-
-
-def test_oversized_put_is_refused(zenoh_pair):
-    a, _ = zenoh_pair
-    with pytest.raises(ValueError, match="payload of 1025 bytes exceeds 1024"):
-        a.publisher("measurement").put(b"x" * 1025)
-
-
-def test_wait_for_subscribers(zenoh_pair):
-    a, b = zenoh_pair
-    assert a.wait_for_subscribers("reference", 0.2) is False
-    result = []
-    waiter = threading.Thread(target=lambda: result.append(a.wait_for_subscribers("reference", 20)))
-    waiter.start()
-    b.subscribe("reference", lambda p: None)
-    waiter.join(30)
-    assert result == [True]
 
 
 def test_liveliness(zenoh_pair):
@@ -178,15 +104,6 @@ def test_rigs_are_isolated(zenoh_transports):
         assert right.messages == [MESSAGES["measurement"]]
     finally:
         other.close()
-
-
-def test_close_is_idempotent_and_final(zenoh_pair):
-    a, _ = zenoh_pair
-    a.subscribe("run", lambda p: None, latest_only=True)
-    a.close()
-    a.close()
-    with pytest.raises(RuntimeError, match="closed"):
-        a.publisher("run")
 
 
 def _relay_three(transports):

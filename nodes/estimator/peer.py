@@ -21,6 +21,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from codec.messages import SOC_ESTIMATE_RANGE, Decoder, Estimate, Measurement, RunControl, encode
@@ -54,8 +55,11 @@ class RigState:
 class EstimatorService:
     """Pure message handling of the estimator peer: bytes in, bytes out (no sockets)."""
 
-    def __init__(self, model_spec: str, initial_soc_override: float | None = None) -> None:
+    def __init__(self, model_spec: str, initial_soc_override: float | None = None, *,
+                 make: Callable[[str], Estimator] = make_estimator) -> None:
+        """``make`` builds one rig's estimator from ``model_spec`` (tests inject wrappers)."""
         self._model_spec = model_spec
+        self._make = make
         self._override = (
             None if initial_soc_override is None else check_initial_soc(initial_soc_override)
         )
@@ -65,12 +69,12 @@ class EstimatorService:
         self.rigs: dict[str, RigState] = {}
         self.runs_ended = 0
         # Built once: a bad --model fails at start-up with a clear message, not at the first sample.
-        self.model_id = make_estimator(model_spec).model_id
+        self.model_id = make(model_spec).model_id
 
     def _rig(self, rig: str) -> RigState:
         state = self.rigs.get(rig)
         if state is None:
-            state = self.rigs[rig] = RigState(make_estimator(self._model_spec))
+            state = self.rigs[rig] = RigState(self._make(self._model_spec))
         return state
 
     def on_run(self, rig: str, payload: bytes) -> None:

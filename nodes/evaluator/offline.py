@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 
-
 from nodes.dataset import Dataset
 from nodes.estimator import make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
