@@ -12,7 +12,6 @@ writes the run's Table 5 into the results block of FILE (the project's README).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import logging
 import re
@@ -151,7 +150,12 @@ def _metrics_from_recording(cols: dict, estimate: str) -> dict | None:
 
 
 def have_matplotlib() -> bool:
-    return importlib.util.find_spec("matplotlib") is not None
+    """Whether the figures can be drawn (matplotlib, the ``[report]`` extra, is installed)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _draw_figures(rep: ReportInput) -> None:
