@@ -47,9 +47,24 @@ def train_seconds(data: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for layout in (1, 2):
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "nodes.cli", "train", "--layout", str(layout),
-                            "--data", str(data), "--out", f"{tmp}/l{layout}.json",
-                            "--no-progress"], check=True, capture_output=True, cwd=ROOT)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "nodes.cli",
+                    "train",
+                    "--layout",
+                    str(layout),
+                    "--data",
+                    str(data),
+                    "--out",
+                    f"{tmp}/l{layout}.json",
+                    "--no-progress",
+                ],
+                check=True,
+                capture_output=True,
+                cwd=ROOT,
+            )
             out[f"layout{layout}_s"] = round(time.perf_counter() - t0, 1)
     out["total_s"] = round(sum(out.values()), 1)
     return out
@@ -58,8 +73,12 @@ def train_seconds(data: Path) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", action="store_true", help="also time the training of both layouts")
-    ap.add_argument("--data", type=Path, default=ROOT / "data" / "train.csv",
-                    help="training CSV for --train (default data/train.csv)")
+    ap.add_argument(
+        "--data",
+        type=Path,
+        default=ROOT / "data" / "train.csv",
+        help="training CSV for --train (default data/train.csv)",
+    )
     args = ap.parse_args()
     res: dict = {"step": {s: step_cost_us(s) for s in ("layout1", "layout2", "coulomb", "ekf")}}
     res["step_target_us"] = 20.0

@@ -38,8 +38,9 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
         description="Hardware-in-the-loop rig for battery state-of-charge estimation. "
         "Positive current = discharge throughout.",
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more logging (-vv: debug)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # Only the chosen sub-command's module is imported; the others get a bare entry for --help.
     chosen = next((a for a in argv if not a.startswith("-")), None)

@@ -46,8 +46,10 @@ def ensure_datasets(data_dir: Path, names: tuple[str, ...], seed: int) -> dict[s
     missing = [n for n, p in files.items() if not p.exists()]
     unknown = [n for n in missing if n not in DATASET_NAMES]
     if unknown:
-        raise UserError(f"dataset {unknown[0]!r} not found at {files[unknown[0]]} (generated "
-                        f"datasets are {', '.join(DATASET_NAMES)})")
+        raise UserError(
+            f"dataset {unknown[0]!r} not found at {files[unknown[0]]} (generated "
+            f"datasets are {', '.join(DATASET_NAMES)})"
+        )
     if missing:
         print(f"generating datasets in {data_dir} (seed {seed}) ...", file=sys.stderr)
         generate(data_dir, seed=seed)
@@ -57,8 +59,13 @@ def ensure_datasets(data_dir: Path, names: tuple[str, ...], seed: int) -> dict[s
 def git_commit() -> str | None:
     """The short commit of the checkout this package runs from (None when installed)."""
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                             capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None if out.returncode == 0 else None
@@ -66,26 +73,50 @@ def git_commit() -> str | None:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
-    parser.add_argument("--pace", type=pace, default=Pace.parse("lockstep"),
-                        help="lockstep (default) | realtime (10 Hz: a test runs ~40 min) | Nx")
-    parser.add_argument("--data-dir", default=None, metavar="DIR",
-                        help="where test_a.csv / test_b.csv are (generated if missing; "
-                        "default: ./data)")
-    parser.add_argument("--seed", type=int_at_least(0), default=0,
-                        help="dataset seed if generated")
-    parser.add_argument("--out", default=None, metavar="DIR",
-                        help="run folder (default: ./recordings/<date-time>)")
-    parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), metavar="MODEL",
-                        help="estimators to run (default: layout1 layout2; also coulomb, ekf, "
-                        "or artifact paths)")
-    parser.add_argument("--datasets", nargs="+", default=list(DATASETS), metavar="NAME",
-                        help="datasets of --data-dir to run (default: test_a test_b)")
-    parser.add_argument("--limit", type=int_at_least(2), default=None, metavar="N",
-                        help="send only the first N samples of each dataset")
+    parser.add_argument(
+        "--pace",
+        type=pace,
+        default=Pace.parse("lockstep"),
+        help="lockstep (default) | realtime (10 Hz: a test runs ~40 min) | Nx",
+    )
+    parser.add_argument(
+        "--data-dir",
+        default=None,
+        metavar="DIR",
+        help="where test_a.csv / test_b.csv are (generated if missing; default: ./data)",
+    )
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="dataset seed if generated")
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="run folder (default: ./recordings/<date-time>)"
+    )
+    parser.add_argument(
+        "--layouts",
+        nargs="+",
+        default=list(LAYOUTS),
+        metavar="MODEL",
+        help="estimators to run (default: layout1 layout2; also coulomb, ekf, or artifact paths)",
+    )
+    parser.add_argument(
+        "--datasets",
+        nargs="+",
+        default=list(DATASETS),
+        metavar="NAME",
+        help="datasets of --data-dir to run (default: test_a test_b)",
+    )
+    parser.add_argument(
+        "--limit",
+        type=int_at_least(2),
+        default=None,
+        metavar="N",
+        help="send only the first N samples of each dataset",
+    )
     parser.add_argument("--no-record", action="store_true", help="no rerun recordings")
     parser.add_argument("--no-report", action="store_true", help="no report.md / figures")
-    parser.add_argument("--low-latency", action="store_true",
-                        help="run the peers with --low-latency (PM QoS; needs root)")
+    parser.add_argument(
+        "--low-latency",
+        action="store_true",
+        help="run the peers with --low-latency (PM QoS; needs root)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,26 +144,41 @@ def run(args: argparse.Namespace) -> int:
     try:
         evaluator.wait_ready()
         for layout in args.layouts:
-            estimator = Peer("estimator", ["--model", layout, *low,
-                                           *rig.args("estimator", fresh_port=True)],
-                             log_dir=logs)
+            estimator = Peer(
+                "estimator",
+                ["--model", layout, *low, *rig.args("estimator", fresh_port=True)],
+                log_dir=logs,
+            )
             try:
                 estimator.wait_ready()
                 for name, path in files.items():
                     stats_path = logs / f"plant-{layout}-{name}.json"
-                    plant_args = ["--data", str(path), "--pace", str(run_pace), "--stats-json",
-                                  str(stats_path), *low, *rig.args("plant")]
+                    plant_args = [
+                        "--data",
+                        str(path),
+                        "--pace",
+                        str(run_pace),
+                        "--stats-json",
+                        str(stats_path),
+                        *low,
+                        *rig.args("plant"),
+                    ]
                     if args.limit:
                         plant_args += ["--limit", str(args.limit)]
-                    print(f"run: {layout} on {name} over {args.transport} ({run_pace})",
-                          file=sys.stderr)
+                    print(
+                        f"run: {layout} on {name} over {args.transport} ({run_pace})",
+                        file=sys.stderr,
+                    )
                     plant = Peer("plant", plant_args, log_dir=logs, quiet=False)
                     rc = plant.wait()
                     if rc != 0:
-                        raise UserError(f"plant failed ({rc}) on {layout}/{name}; see "
-                                        f"{plant.log_path}:\n{plant.tail()}")
-                    plant_stats.append({"layout": layout, "dataset": name,
-                                        **json.loads(stats_path.read_text())})
+                        raise UserError(
+                            f"plant failed ({rc}) on {layout}/{name}; see "
+                            f"{plant.log_path}:\n{plant.tail()}"
+                        )
+                    plant_stats.append(
+                        {"layout": layout, "dataset": name, **json.loads(stats_path.read_text())}
+                    )
             finally:
                 estimator.stop()
         rc = evaluator.wait(timeout_s=120)
@@ -141,9 +187,15 @@ def run(args: argparse.Namespace) -> int:
     finally:
         evaluator.stop()
     info, rows = load_summary(out_dir)
-    info.update(run=out_dir.name, git_commit=git_commit(), pace=str(run_pace),
-                transport=args.transport, models=list(args.layouts),
-                datasets={n: str(p) for n, p in files.items()}, plant=plant_stats)
+    info.update(
+        run=out_dir.name,
+        git_commit=git_commit(),
+        pace=str(run_pace),
+        transport=args.transport,
+        models=list(args.layouts),
+        datasets={n: str(p) for n, p in files.items()},
+        plant=plant_stats,
+    )
     write_summary(out_dir, rows, info)
     if not args.no_report:
         write_report(out_dir)

@@ -35,24 +35,33 @@ class Peer:
         self.ready_file = Path(ready)
         self.log_path = Path(log_dir) / f"{role}-{time.strftime('%H%M%S')}-{os.getpid()}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self.cmd = [sys.executable, "-m", "nodes.cli", role, *args,
-                    "--ready-file", str(self.ready_file)]
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "nodes.cli",
+            role,
+            *args,
+            "--ready-file",
+            str(self.ready_file),
+        ]
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - lives as long as the process
         log.info("starting %s: %s", role, " ".join(self.cmd))
         # Progress bars of a plant go to our terminal; everything else to its log file.
         stderr = None if (role == "plant" and not quiet) else self._log
-        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=stderr,
-                                     stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=self._log, stderr=stderr, stdin=subprocess.DEVNULL
+        )
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
         while not self.ready_file.exists():
             if self.proc.poll() is not None:
-                raise UserError(f"{self.role} exited with {self.proc.returncode} before it was "
-                                f"ready; see {self.log_path}:\n{self.tail()}")
+                raise UserError(
+                    f"{self.role} exited with {self.proc.returncode} before it was "
+                    f"ready; see {self.log_path}:\n{self.tail()}"
+                )
             if time.monotonic() > deadline:
-                raise UserError(f"{self.role} not ready after {timeout_s:g} s; see "
-                                f"{self.log_path}")
+                raise UserError(f"{self.role} not ready after {timeout_s:g} s; see {self.log_path}")
             time.sleep(0.02)
 
     def wait(self, timeout_s: float | None = None) -> int:
@@ -109,8 +118,11 @@ class LocalRig:
         if self.transport == "udp":
             return [*common, *udp_loopback_args(self._udp_base)]
         out = [*common, "--transport", "zenoh", "--mode", "peer", "--no-multicast-scouting"]
-        listen_roles = {"evaluator": (), "estimator": ("evaluator",),
-                        "plant": ("evaluator", "estimator")}[role]
+        listen_roles = {
+            "evaluator": (),
+            "estimator": ("evaluator",),
+            "plant": ("evaluator", "estimator"),
+        }[role]
         if role != "plant":
             out += ["--listen", f"tcp/127.0.0.1:{self._port(role, fresh_port)}"]
         for other in listen_roles:

@@ -112,8 +112,9 @@ class CpuLatencyQos:
                 os.write(self._fd, struct.pack("i", 0))
                 self.active = True
             except OSError as exc:
-                logging.getLogger(__name__).warning("--low-latency: cannot hold %s at 0: %s",
-                                                    self.PATH, exc)
+                logging.getLogger(__name__).warning(
+                    "--low-latency: cannot hold %s at 0: %s", self.PATH, exc
+                )
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -125,9 +126,12 @@ class CpuLatencyQos:
 
 
 def add_low_latency_arg(parser) -> None:
-    parser.add_argument("--low-latency", action="store_true",
-                        help="keep idle CPUs polling while running (Linux PM QoS, "
-                        "/dev/cpu_dma_latency = 0; needs root): lower round trips, more power")
+    parser.add_argument(
+        "--low-latency",
+        action="store_true",
+        help="keep idle CPUs polling while running (Linux PM QoS, "
+        "/dev/cpu_dma_latency = 0; needs root): lower round trips, more power",
+    )
 
 
 def percentiles(values) -> dict[str, float | None]:
@@ -136,5 +140,8 @@ def percentiles(values) -> dict[str, float | None]:
     v = v[np.isfinite(v)]
     if v.size == 0:
         return {"p50": None, "p99": None, "max": None}
-    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
+    return {
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+    }

@@ -24,8 +24,12 @@ def test_coulomb_integrates_the_measured_current_exactly():
 def test_coulomb_rejects_bad_samples_and_config():
     est = make_estimator("coulomb")
     est.reset(0.5)
-    for args in ((math.nan, 50.0, 25.0, 0.1), (5.0, math.inf, 25.0, 0.1),
-                 (5.0, 50.0, 25.0, -0.1), (5.0, 50.0, 25.0, math.nan)):
+    for args in (
+        (math.nan, 50.0, 25.0, 0.1),
+        (5.0, math.inf, 25.0, 0.1),
+        (5.0, 50.0, 25.0, -0.1),
+        (5.0, 50.0, 25.0, math.nan),
+    ):
         assert est.step(*args) == 0.5
     with pytest.raises(ValueError, match="capacity_Ah"):
         CoulombEstimator(0.0)

@@ -73,7 +73,10 @@ def test_a_bad_dataset_file_is_a_user_error(tmp_path, capsys):
 def test_progress_bars_only_on_a_terminal(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "nodes.cli", "datasets", "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=60, check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
     )
     assert "\r" not in proc.stderr and "\r" not in proc.stdout
     assert (tmp_path / "test_a.csv").is_file()

@@ -8,13 +8,26 @@ from nodes.evaluator.peer import EARLY_S, Collector
 
 
 def _start(c, run_id, t, samples=3, event="start"):
-    c.on_run(encode(RunControl(seq=0, event=event, run_id=run_id, dataset="test_b",
-                               samples=samples, sample_period_s=0.1, initial_soc=0.6)), t)
+    c.on_run(
+        encode(
+            RunControl(
+                seq=0,
+                event=event,
+                run_id=run_id,
+                dataset="test_b",
+                samples=samples,
+                sample_period_s=0.1,
+                initial_soc=0.6,
+            )
+        ),
+        t,
+    )
 
 
 def _est(c, seq, t, soc=0.5):
-    c.on_estimate(encode(Estimate(seq=seq, time_s=0.1 * (seq + 1), soc=soc, model="m",
-                                  compute_us=1.0)), t)
+    c.on_estimate(
+        encode(Estimate(seq=seq, time_s=0.1 * (seq + 1), soc=soc, model="m", compute_us=1.0)), t
+    )
 
 
 def test_estimate_before_the_first_start_goes_to_that_run():

@@ -35,15 +35,27 @@ def soc_hil(*args, timeout=240):
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
 def test_demo_runs_three_processes_and_matches_simulation(data_dir, tmp_path, transport):
     out = tmp_path / "run"
-    proc = soc_hil("demo", "--transport", transport, "--data-dir", str(data_dir), "--out",
-                   str(out), "--limit", "3000")
+    proc = soc_hil(
+        "demo",
+        "--transport",
+        transport,
+        "--data-dir",
+        str(data_dir),
+        "--out",
+        str(out),
+        "--limit",
+        "3000",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["runs"]
     assert len(rows) == 8
     assert {(r["layout"], r["dataset"], r["mode"]) for r in rows} == {
-        (lay, ds, mode) for lay in ("layout1", "layout2") for ds in ("test_a", "test_b")
-        for mode in ("sim", "hil")}
+        (lay, ds, mode)
+        for lay in ("layout1", "layout2")
+        for ds in ("test_a", "test_b")
+        for mode in ("sim", "hil")
+    }
     for r in rows:
         assert r["samples"] == 3000 and 0 <= r["mape"] < 0.05
         if r["mode"] == "hil":
@@ -59,12 +71,21 @@ def test_demo_runs_three_processes_and_matches_simulation(data_dir, tmp_path, tr
         cols = read_columns(rrd)
         # what the recording holds is, sample for sample, the reference and the estimator's
         # offline answers on the same measurements
-        sim = run_offline(make_estimator(lay), ds.current_A[:3000], ds.voltage_V[:3000],
-                          ds.temperature_C[:3000], ds.time_s[:3000], float(ds.soc[0]))
-        for entity, expected in (("soc/hil", sim), ("soc/sim", sim),
-                                 ("soc/reference", ds.soc[:3000]),
-                                 ("pack/current_A", ds.current_A[:3000]),
-                                 ("error/hil_abs", np.abs(ds.soc[:3000] - sim))):
+        sim = run_offline(
+            make_estimator(lay),
+            ds.current_A[:3000],
+            ds.voltage_V[:3000],
+            ds.temperature_C[:3000],
+            ds.time_s[:3000],
+            float(ds.soc[0]),
+        )
+        for entity, expected in (
+            ("soc/hil", sim),
+            ("soc/sim", sim),
+            ("soc/reference", ds.soc[:3000]),
+            ("pack/current_A", ds.current_A[:3000]),
+            ("error/hil_abs", np.abs(ds.soc[:3000] - sim)),
+        ):
             seq, time_s, values = cols[entity]
             np.testing.assert_array_equal(seq, np.arange(3000))
             np.testing.assert_array_equal(values, expected, err_msg=entity)
@@ -77,16 +98,26 @@ def test_sigterm_mid_run_leaves_verified_recording_and_summary(data_dir, tmp_pat
     out = tmp_path / "run"
     rig = LocalRig("zenoh", rig="sigterm-test")
     logs = tmp_path / "logs"
-    evaluator = Peer("evaluator", ["--out", str(out), "--model", "coulomb",
-                                   *rig.args("evaluator")], log_dir=logs)
+    evaluator = Peer(
+        "evaluator", ["--out", str(out), "--model", "coulomb", *rig.args("evaluator")], log_dir=logs
+    )
     estimator = plant = None
     try:
         evaluator.wait_ready()
-        estimator = Peer("estimator", ["--model", "coulomb", *rig.args("estimator")],
-                         log_dir=logs)
+        estimator = Peer("estimator", ["--model", "coulomb", *rig.args("estimator")], log_dir=logs)
         estimator.wait_ready()
-        plant = Peer("plant", ["--data", str(data_dir / "test_b.csv"), "--pace", "20x",
-                               "--no-progress", *rig.args("plant")], log_dir=logs)
+        plant = Peer(
+            "plant",
+            [
+                "--data",
+                str(data_dir / "test_b.csv"),
+                "--pace",
+                "20x",
+                "--no-progress",
+                *rig.args("plant"),
+            ],
+            log_dir=logs,
+        )
         rrd = out / "coulomb_test_b.rrd"
         assert wait_until(lambda: rrd.exists() and rrd.stat().st_size > 0, 60), evaluator.tail()
         time.sleep(1.5)  # let a few batches of the run land in the file before the signal
@@ -105,13 +136,16 @@ def test_sigterm_mid_run_leaves_verified_recording_and_summary(data_dir, tmp_pat
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("args, needle", [
-    (["plant", "--cycle", "udds", "--pace", "fast"], "--pace: 'fast'"),
-    (["plant", "--data", "/nonexistent.csv"], "/nonexistent.csv"),
-    (["estimator", "--model", "nosuchmodel"], "nosuchmodel"),
-    (["estimator", "--model", "coulomb", "--rig", "a/b"], "a/b"),
-    (["demo", "--transport", "udp", "--pace=-3x"], "-3x"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["plant", "--cycle", "udds", "--pace", "fast"], "--pace: 'fast'"),
+        (["plant", "--data", "/nonexistent.csv"], "/nonexistent.csv"),
+        (["estimator", "--model", "nosuchmodel"], "nosuchmodel"),
+        (["estimator", "--model", "coulomb", "--rig", "a/b"], "a/b"),
+        (["demo", "--transport", "udp", "--pace=-3x"], "-3x"),
+    ],
+)
 def test_bad_arguments_give_one_line_errors(args, needle):
     proc = soc_hil(*args)
     assert proc.returncode == 2

@@ -73,14 +73,14 @@ def test_evaluate_command_json(datasets, dataset_dir, capsys):
     assert {"mspe", "mape", "rmse", "mae", "samples"} <= set(res)
     assert res["samples"] == datasets["test_b"].n
     assert 0.0 < res["mape"] < 0.01
-    assert main(["evaluate", "--model", "layout1", "--data", str(path),
-                 "--initial-soc", "0.7"]) == 0
+    assert (
+        main(["evaluate", "--model", "layout1", "--data", str(path), "--initial-soc", "0.7"]) == 0
+    )
     text = capsys.readouterr().out
     assert "MAPE" in text and "recovery" in text
     assert main(["evaluate", "--model", "nope.json", "--data", str(path)]) == 2
     assert "not found" in capsys.readouterr().err
-    assert main(["evaluate", "--model", "ekf", "--data", str(path),
-                 "--initial-soc", "1.5"]) == 2
+    assert main(["evaluate", "--model", "ekf", "--data", str(path), "--initial-soc", "1.5"]) == 2
     assert "argument --initial-soc: '1.5' must be in 0..1" in capsys.readouterr().err
 
 
@@ -91,8 +91,9 @@ def test_loop_diagnostics_predict_the_closed_loop(datasets, layout):
 
     ds = datasets["test_b"]
     model = make_estimator(layout).model
-    diag = loop_diagnostics(model, ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc,
-                            ds.sample_period_s)
+    diag = loop_diagnostics(
+        model, ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.sample_period_s
+    )
     tau = diag["loop_time_constant_s"]
     assert 50.0 < tau < 5000.0
     # A small fed-back error decays as exp(-t/τ): compare two closed-loop runs 0.01 apart.

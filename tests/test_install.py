@@ -20,7 +20,7 @@ from tests.helpers import wait_until
 ROOT = Path(__file__).resolve().parents[1]
 
 #: imported at start-up by every Python process that has this folder on its path
-BLOCKER = '''
+BLOCKER = """
 import importlib.abc, sys
 
 class _Block(importlib.abc.MetaPathFinder):
@@ -30,7 +30,7 @@ class _Block(importlib.abc.MetaPathFinder):
         return None
 
 sys.meta_path.insert(0, _Block())
-'''
+"""
 
 
 @pytest.fixture
@@ -47,8 +47,20 @@ def no_torch_env(tmp_path) -> dict:
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("dist")
     proc = subprocess.run(
-        [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(out),
-         str(ROOT)], capture_output=True, text=True, timeout=240)
+        [
+            sys.executable,
+            "-m",
+            "build",
+            "--wheel",
+            "--no-isolation",
+            "--outdir",
+            str(out),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     (whl,) = out.glob("soc_hil-*.whl")
     return whl
@@ -57,16 +69,25 @@ def wheel(tmp_path_factory) -> Path:
 @pytest.mark.timeout(300)
 def test_wheel_holds_every_package_model_and_table(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    for f in ("nodes/estimator/models/layout1.json", "nodes/estimator/models/layout2.json",
-              "nodes/estimator/models/ekf_cell.json", "nodes/plant/data/cell_tables.json",
-              "nodes/plant/data/cell_tables.csv", "nodes/plant/data/udds.csv",
-              "nodes/plant/data/wltc_3b.csv", "codec/messages.py", "nodes/cli.py",
-              "training/train.py", "training/identify_ekf.py"):
+    for f in (
+        "nodes/estimator/models/layout1.json",
+        "nodes/estimator/models/layout2.json",
+        "nodes/estimator/models/ekf_cell.json",
+        "nodes/plant/data/cell_tables.json",
+        "nodes/plant/data/cell_tables.csv",
+        "nodes/plant/data/udds.csv",
+        "nodes/plant/data/wltc_3b.csv",
+        "codec/messages.py",
+        "nodes/cli.py",
+        "training/train.py",
+        "training/identify_ekf.py",
+    ):
         assert f in names, f
     meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
     text = zipfile.ZipFile(wheel).read(meta).decode()
-    requires = [ln.split(":", 1)[1].strip() for ln in text.splitlines()
-                if ln.startswith("Requires-Dist:")]
+    requires = [
+        ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("Requires-Dist:")
+    ]
     core = [r for r in requires if "extra ==" not in r]
     assert not any(r.startswith(("torch", "matplotlib")) for r in core), core
     assert any(r.startswith("torch") and 'extra == "train"' in r for r in requires)
@@ -82,13 +103,34 @@ def test_demo_from_an_empty_folder_with_the_wheel_and_no_torch(wheel, tmp_path, 
     work = tmp_path / "empty"
     work.mkdir()
     env = {**no_torch_env, "PYTHONPATH": os.pathsep.join([str(site), no_torch_env["PYTHONPATH"]])}
-    where = subprocess.run([sys.executable, "-c", "import nodes; print(nodes.__file__)"],
-                           cwd=work, env=env, capture_output=True, text=True, check=True)
+    where = subprocess.run(
+        [sys.executable, "-c", "import nodes; print(nodes.__file__)"],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert where.stdout.startswith(str(site)), where.stdout  # the wheel, not the checkout
     proc = subprocess.run(
-        [sys.executable, "-m", "nodes.cli", "demo", "--layouts", "layout2", "--datasets",
-         "test_b", "--limit", "300"], cwd=work, env=env, capture_output=True, text=True,
-        timeout=240)
+        [
+            sys.executable,
+            "-m",
+            "nodes.cli",
+            "demo",
+            "--layouts",
+            "layout2",
+            "--datasets",
+            "test_b",
+            "--limit",
+            "300",
+        ],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (work / "data" / "test_b.csv").is_file()  # datasets default to ./data
     (run,) = (work / "recordings").iterdir()  # runs default to ./recordings
@@ -104,31 +146,70 @@ def test_demo_from_an_empty_folder_with_the_wheel_and_no_torch(wheel, tmp_path, 
 def test_evaluate_runs_without_torch(dataset_dir, no_torch_env):
     for spec in ("layout1", "layout2", "ekf", "coulomb"):
         proc = subprocess.run(
-            [sys.executable, "-m", "nodes.cli", "evaluate", "--model", spec, "--data",
-             str(dataset_dir / "test_b.csv"), "--json"], env=no_torch_env, capture_output=True,
-            text=True, timeout=60)
+            [
+                sys.executable,
+                "-m",
+                "nodes.cli",
+                "evaluate",
+                "--model",
+                spec,
+                "--data",
+                str(dataset_dir / "test_b.csv"),
+                "--json",
+            ],
+            env=no_torch_env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert 0.0 < json.loads(proc.stdout)["mape"] < 0.02
-    blocked = subprocess.run([sys.executable, "-c", "import torch"], env=no_torch_env,
-                             capture_output=True, text=True)
+    blocked = subprocess.run(
+        [sys.executable, "-c", "import torch"], env=no_torch_env, capture_output=True, text=True
+    )
     assert blocked.returncode != 0 and "blocked by the test" in blocked.stderr
 
 
 @pytest.mark.timeout(120)
-def test_estimator_peer_serves_a_run_without_torch(dataset_dir, no_torch_env, udp_base,
-                                                   udp_transports, tmp_path):
+def test_estimator_peer_serves_a_run_without_torch(
+    dataset_dir, no_torch_env, udp_base, udp_transports, tmp_path
+):
     ready = tmp_path / "est.ready"
     est = subprocess.Popen(
-        [sys.executable, "-m", "nodes.cli", "estimator", "--model", "layout2", "--runs", "1",
-         "--transport", "udp", "--udp-port-base", str(udp_base), "--ready-file", str(ready)],
-        env=no_torch_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "nodes.cli",
+            "estimator",
+            "--model",
+            "layout2",
+            "--runs",
+            "1",
+            "--transport",
+            "udp",
+            "--udp-port-base",
+            str(udp_base),
+            "--ready-file",
+            str(ready),
+        ],
+        env=no_torch_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert wait_until(lambda: ready.exists() or est.poll() is not None, 30)
         assert est.poll() is None, est.stderr.read()
         plant = udp_transports("plant")  # the evaluator ports have no listener: fine
         run = load_csv(dataset_dir / "test_b.csv").head(500)
-        stats = publish_run(plant, run, pace=Pace.parse("lockstep"), wait_s=10,
-                            progress=False, expect_evaluator=False)
+        stats = publish_run(
+            plant,
+            run,
+            pace=Pace.parse("lockstep"),
+            wait_s=10,
+            progress=False,
+            expect_evaluator=False,
+        )
         assert stats["answered"] == run.n and stats["lost"] == 0
         assert est.wait(30) == 0
     finally:

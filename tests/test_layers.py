@@ -82,8 +82,10 @@ def _violations(graph: dict[str, set[str]]) -> list[str]:
                 if allowed is not None and not any(
                     target == a or (a != "nodes" and _under(target, a)) for a in allowed
                 ):
-                    bad.append(f"{importer} imports {target} (rule: {prefix} imports only "
-                               f"{', '.join(allowed)})")
+                    bad.append(
+                        f"{importer} imports {target} (rule: {prefix} imports only "
+                        f"{', '.join(allowed)})"
+                    )
     return bad
 
 
@@ -97,8 +99,14 @@ def test_transport_imports_nothing_but_codec_errors_and_itself():
     graph = _graph()
     for mod, imported in graph.items():
         if _under(mod, "nodes.transport"):
-            others = {t for t in imported if t != "nodes" and not _under(t, "nodes.transport")
-                      and not _under(t, "codec") and not _under(t, "nodes.errors")}
+            others = {
+                t
+                for t in imported
+                if t != "nodes"
+                and not _under(t, "nodes.transport")
+                and not _under(t, "codec")
+                and not _under(t, "nodes.errors")
+            }
             assert others == set(), f"{mod} imports {others}"
 
 
@@ -124,8 +132,14 @@ def test_the_checker_catches_each_kind_of_violation(graph, expected):
 
 def test_function_level_and_relative_imports_are_seen(tmp_path):
     src = tmp_path / "x.py"
-    src.write_text("def f():\n    from nodes.plant import pack\n    import training.train\n"
-                   "from .sensor import x\n")
+    src.write_text(
+        "def f():\n    from nodes.plant import pack\n    import training.train\n"
+        "from .sensor import x\n"
+    )
     assert _imports(src, "nodes.plant.live") == {
-        "nodes.plant", "nodes.plant.pack", "training.train", "nodes.plant.sensor",
-        "nodes.plant.sensor.x"}
+        "nodes.plant",
+        "nodes.plant.pack",
+        "training.train",
+        "nodes.plant.sensor",
+        "nodes.plant.sensor.x",
+    }

@@ -28,10 +28,19 @@ def _random_model(layout: int, seed: int = 0, temperature: bool = True) -> NarxM
     lo = np.array([-100.0, 45.0, -50.0, 46.0, 20.0][:n_s])
     hi = np.array([100.0, 58.0, 60.0, 57.0, 60.0][:n_s])
     W1 = rng.normal(0.0, 0.3, (h, r))
-    W1[:, -len(arch.output_delays):] = 0.2  # contracting loop
-    return NarxModel(arch=arch, x_min=lo, x_max=hi, y_min=0.2, y_max=0.9, W1=W1,
-                     b1=rng.normal(0.0, 0.1, h), W2=rng.normal(0.0, 0.5, h), b2=0.1,
-                     training={"seed": seed})
+    W1[:, -len(arch.output_delays) :] = 0.2  # contracting loop
+    return NarxModel(
+        arch=arch,
+        x_min=lo,
+        x_max=hi,
+        y_min=0.2,
+        y_max=0.9,
+        W1=W1,
+        b1=rng.normal(0.0, 0.1, h),
+        W2=rng.normal(0.0, 0.5, h),
+        b2=0.1,
+        training={"seed": seed},
+    )
 
 
 def _record(n: int = 1500, seed: int = 1):

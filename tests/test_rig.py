@@ -26,18 +26,22 @@ N_SAMPLES = 1500
 class Peers:
     """Estimator and evaluator serving in threads; `plant(run, pace)` sends a run."""
 
-    def __init__(self, est_t, eval_t, plant_t, out_dir, model="coulomb", record=False,
-                 make=make_estimator):
+    def __init__(
+        self, est_t, eval_t, plant_t, out_dir, model="coulomb", record=False, make=make_estimator
+    ):
         self.plant_t = plant_t
         self.stop_est, self.stop_eval = StopFlag(), StopFlag()
         self.service = EstimatorService(model, make=make)
         self.evaluator = Evaluator(out_dir, ModelResolver([model]), eval_t.name, record=record)
         est_ready, eval_ready = out_dir / "est.ready", out_dir / "eval.ready"
         self.threads = [
-            threading.Thread(target=serve_estimator,
-                             args=(est_t, self.service, self.stop_est, 0, str(est_ready))),
-            threading.Thread(target=serve_evaluator,
-                             args=(eval_t, self.evaluator, self.stop_eval, 1, str(eval_ready))),
+            threading.Thread(
+                target=serve_estimator, args=(est_t, self.service, self.stop_est, 0, str(est_ready))
+            ),
+            threading.Thread(
+                target=serve_evaluator,
+                args=(eval_t, self.evaluator, self.stop_eval, 1, str(eval_ready)),
+            ),
         ]
         for t in self.threads:
             t.start()
@@ -46,8 +50,9 @@ class Peers:
         assert wait_until(lambda: est_ready.exists() and eval_ready.exists(), 10)
 
     def plant(self, run, pace="lockstep", **kw):
-        return publish_run(self.plant_t, run, pace=Pace.parse(pace), wait_s=10, progress=False,
-                           **kw)
+        return publish_run(
+            self.plant_t, run, pace=Pace.parse(pace), wait_s=10, progress=False, **kw
+        )
 
     def finish(self, timeout_s=30):
         self.threads[1].join(timeout_s)
@@ -59,8 +64,14 @@ class Peers:
 
 
 def offline(run, model="coulomb"):
-    return run_offline(make_estimator(model), run.current_A, run.voltage_V, run.temperature_C,
-                       run.time_s, float(run.soc[0]))
+    return run_offline(
+        make_estimator(model),
+        run.current_A,
+        run.voltage_V,
+        run.temperature_C,
+        run.time_s,
+        float(run.soc[0]),
+    )
 
 
 def check_lossless(summary, run, model="coulomb"):
@@ -78,8 +89,9 @@ def check_lossless(summary, run, model="coulomb"):
 
 
 @pytest.mark.timeout(60)
-def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(zenoh_transports, dataset_dir,
-                                                                      tmp_path):
+def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(
+    zenoh_transports, dataset_dir, tmp_path
+):
     est_t, eval_t, plant_t = zenoh_transports(3)
     run = run_from_csv(dataset_dir / "test_a.csv", limit=N_SAMPLES)
     peers = Peers(est_t, eval_t, plant_t, tmp_path)
@@ -90,8 +102,9 @@ def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(zenoh_trans
 
 
 @pytest.mark.timeout(60)
-def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(udp_transports, dataset_dir,
-                                                                   tmp_path):
+def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(
+    udp_transports, dataset_dir, tmp_path
+):
     est_t, eval_t, plant_t = (udp_transports(r) for r in ("estimator", "evaluator", "plant"))
     run = run_from_csv(dataset_dir / "test_b.csv", limit=N_SAMPLES)
     peers = Peers(est_t, eval_t, plant_t, tmp_path)
@@ -133,15 +146,21 @@ class SlowSteps:
 
 
 @pytest.mark.timeout(60)
-def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(zenoh_transports, dataset_dir,
-                                                                 tmp_path):
+def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(
+    zenoh_transports, dataset_dir, tmp_path
+):
     # Real time: one sample per 0.1 s, late = an estimate more than 0.1 s after its reference.
     # Three steps take 0.13 s: exactly those miss; the sample after each waits only ~0.03 s.
     est_t, eval_t, plant_t = zenoh_transports(3)
     run = run_from_csv(dataset_dir / "test_b.csv", limit=40)
     slow = (5, 17, 30)
-    peers = Peers(est_t, eval_t, plant_t, tmp_path,
-                  make=lambda spec: SlowSteps(make_estimator(spec), slow, 0.13))
+    peers = Peers(
+        est_t,
+        eval_t,
+        plant_t,
+        tmp_path,
+        make=lambda spec: SlowSteps(make_estimator(spec), slow, 0.13),
+    )
     peers.plant(run, pace="realtime")
     summary = peers.finish()
     hil = next(r for r in summary["runs"] if r["mode"] == "hil")
@@ -152,13 +171,32 @@ def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(zenoh_transport
 
 
 def _start(service, run_id="r1", soc0=0.8):
-    service.on_run("rig", encode(RunControl(seq=0, event="start", run_id=run_id, dataset="x",
-                                            samples=10, sample_period_s=0.1, initial_soc=soc0)))
+    service.on_run(
+        "rig",
+        encode(
+            RunControl(
+                seq=0,
+                event="start",
+                run_id=run_id,
+                dataset="x",
+                samples=10,
+                sample_period_s=0.1,
+                initial_soc=soc0,
+            )
+        ),
+    )
 
 
 def _meas(seq, current_A=10.0, voltage_V=50.0):
-    return encode(Measurement(seq=seq, time_s=0.1 * (seq + 1), current_A=current_A,
-                              voltage_V=voltage_V, temperature_C=25.0))
+    return encode(
+        Measurement(
+            seq=seq,
+            time_s=0.1 * (seq + 1),
+            current_A=current_A,
+            voltage_V=voltage_V,
+            temperature_C=25.0,
+        )
+    )
 
 
 def test_estimator_service_skips_bad_input_without_touching_state():
@@ -166,11 +204,24 @@ def test_estimator_service_skips_bad_input_without_touching_state():
     _start(clean)
     _start(dirty)
     decoder = Decoder(Estimate)
-    nan_measurement = msgpack.packb({"v": 1, "type": "measurement", "seq": 1, "time_s": 0.2,
-                                     "current_A": float("nan"), "voltage_V": 50.0,
-                                     "temperature_C": 25.0})
-    garbage = [b"\xc1", b"", msgpack.packb([1, 2]), nan_measurement,
-               msgpack.packb({"v": 2, "type": "measurement", "seq": 1})]
+    nan_measurement = msgpack.packb(
+        {
+            "v": 1,
+            "type": "measurement",
+            "seq": 1,
+            "time_s": 0.2,
+            "current_A": float("nan"),
+            "voltage_V": 50.0,
+            "temperature_C": 25.0,
+        }
+    )
+    garbage = [
+        b"\xc1",
+        b"",
+        msgpack.packb([1, 2]),
+        nan_measurement,
+        msgpack.packb({"v": 2, "type": "measurement", "seq": 1}),
+    ]
     for k in range(5):
         a = decoder.decode(clean.on_measurement("rig", _meas(k)))
         if k == 2:
@@ -196,15 +247,27 @@ def test_estimator_service_answers_a_repeat_from_cache_and_drops_stale():
     assert d.decode(second).soc < d.decode(first).soc
     _start(service, run_id="r2", soc0=0.5)  # a new run resets the state
     assert d.decode(service.on_measurement("rig", _meas(0))).soc == pytest.approx(
-        0.5 - 10.0 * 0.1 / (25.0 * 3600), abs=1e-12)
+        0.5 - 10.0 * 0.1 / (25.0 * 3600), abs=1e-12
+    )
 
 
 def test_estimator_state_is_per_rig():
     service = EstimatorService("coulomb")
     for rig, soc0 in (("a", 0.9), ("b", 0.3)):
-        service.on_run(rig, encode(RunControl(seq=0, event="start", run_id="r", dataset="x",
-                                              samples=5, sample_period_s=0.1,
-                                              initial_soc=soc0)))
+        service.on_run(
+            rig,
+            encode(
+                RunControl(
+                    seq=0,
+                    event="start",
+                    run_id="r",
+                    dataset="x",
+                    samples=5,
+                    sample_period_s=0.1,
+                    initial_soc=soc0,
+                )
+            ),
+        )
     d = Decoder(Estimate)
     soc_a = d.decode(service.on_measurement("a", _meas(0))).soc
     soc_b = d.decode(service.on_measurement("b", _meas(0))).soc

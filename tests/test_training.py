@@ -43,8 +43,9 @@ def test_closed_loop_sensitivities_match_torch_func(layout):
     depth = max(arch.output_delays)
     x_all = rng.uniform(-1.0, 1.0, (500, r_in))
     y_all = np.linspace(-0.8, 0.8, 500)
-    win = make_windows(x_all, y_all, np.array([5, 120, 300]), 40, depth,
-                       np.array([0.0, 0.2, -0.3]), grace=4)
+    win = make_windows(
+        x_all, y_all, np.array([5, 120, 300]), 40, depth, np.array([0.0, 0.2, -0.3]), grace=4
+    )
     y, jac = closed_loop(theta, arch, win, jacobian=True)
 
     def run(th):
@@ -70,8 +71,13 @@ def _linear_problem(n=50, seed=0):
 
 def test_lm_solves_least_squares_and_follows_trainlm_mu_rule():
     a, b, x_true = _linear_problem()
-    res = levenberg_marquardt(np.zeros(3), lambda x: (a @ x - b, a), lambda x: a @ x - b,
-                              None, LMConfig(epochs=50, progress=False))
+    res = levenberg_marquardt(
+        np.zeros(3),
+        lambda x: (a @ x - b, a),
+        lambda x: a @ x - b,
+        None,
+        LMConfig(epochs=50, progress=False),
+    )
     assert res.stop_reason in ("goal", "min_grad")
     assert np.allclose(res.theta, x_true, atol=1e-7)
     # every epoch here succeeds at the first trial: μ ← μ·0.1 each time from 1e-3
@@ -86,8 +92,9 @@ def test_lm_raises_mu_on_failed_steps():
     def res_jac(x):
         return np.arctan(x), np.array([[1.0 / (1.0 + x[0] ** 2)]])
 
-    res = levenberg_marquardt(np.array([2.0]), res_jac, np.arctan, None,
-                              LMConfig(epochs=1, progress=False))
+    res = levenberg_marquardt(
+        np.array([2.0]), res_jac, np.arctan, None, LMConfig(epochs=1, progress=False)
+    )
     assert res.history[0]["mse"] < np.arctan(2.0) ** 2
     mu_tried = res.history[0]["mu"] / 0.1  # μ of the accepted trial
     assert mu_tried > 1e-3
@@ -104,8 +111,9 @@ def test_lm_early_stop_after_six_validation_failures_returns_best():
     def res_jac(x):  # r = x³: Gauss-Newton converges slowly (x ← 2x/3)
         return x**3, np.array([[3.0 * x[0] ** 2]])
 
-    res = levenberg_marquardt(np.array([1.0]), res_jac, lambda x: x**3, val,
-                              LMConfig(progress=False))
+    res = levenberg_marquardt(
+        np.array([1.0]), res_jac, lambda x: x**3, val, LMConfig(progress=False)
+    )
     assert res.stop_reason == "validation"
     assert res.epochs == 6
     assert np.array_equal(res.theta, np.array([1.0]))  # the best-validation (initial) θ
@@ -129,10 +137,18 @@ def _small_record(n=4000, seed=0):
 
 
 @pytest.mark.timeout(100)
-def test_training_is_deterministic_and_runtime_agrees():
+def test_training_is_deterministic_and_runtime_agrees(tmp_path):
     t, rec = _small_record()
-    cfg = TrainConfig(seed=3, method="closed-loop", observer_epochs=4, closed_loop_epochs=2,
-                      window=600, grace_s=20.0, temperature_copies=1, progress=False)
+    cfg = TrainConfig(
+        seed=3,
+        method="closed-loop",
+        observer_epochs=4,
+        closed_loop_epochs=2,
+        window=600,
+        grace_s=20.0,
+        temperature_copies=1,
+        progress=False,
+    )
     arch = layout_architecture(2, temperature=True)
     m1 = train_narx(arch, t, rec, cfg)
     m2 = train_narx(arch, t, rec, cfg)
@@ -140,11 +156,30 @@ def test_training_is_deterministic_and_runtime_agrees():
     assert m1.training["closed_loop"]["epochs"] >= 1
     assert m1.training["temperature_copies"] == 1
     assert m1.arch.sample_period_s == pytest.approx(0.1)
+    # the numpy runtime (what the peers run) computes what the training code trained
+    from nodes.estimator import run_offline
+    from nodes.estimator.artifact import load_model, save_model
+    from nodes.estimator.narx import NarxEstimator
+    from training.train import run_closed_loop
+
+    path = tmp_path / "m1.json"
+    save_model(m1, path)
+    loaded = load_model(path)
+    assert np.array_equal(loaded.W1, m1.W1) and loaded.b2 == m1.b2  # artifact bit for bit
+    runtime = run_offline(
+        NarxEstimator(loaded), rec.current_A, rec.voltage_V, rec.temperature_C, t, float(rec.soc[0])
+    )
+    trained = run_closed_loop(
+        m1, rec.current_A, rec.voltage_V, rec.temperature_C, float(rec.soc[0])
+    )
+    assert np.max(np.abs(runtime - trained)) < 1e-12
+    assert np.max(np.abs(runtime - rec.soc)) < 0.2  # and it is an SOC estimate, not noise
     m3 = train_narx(arch, t, rec, TrainConfig(**{**cfg.__dict__, "seed": 4}))
     assert not np.array_equal(m1.W1, m3.W1)
     # a poor fit of the training record is retried from another start
-    strict = TrainConfig(**{**cfg.__dict__, "accept_mape": 1e-12, "max_attempts": 2,
-                            "method": "observer"})
+    strict = TrainConfig(
+        **{**cfg.__dict__, "accept_mape": 1e-12, "max_attempts": 2, "method": "observer"}
+    )
     m4 = train_narx(arch, t, rec, strict)
     assert m4.training["attempts"] == 2
     assert 1 <= m1.training["attempts"] <= cfg.max_attempts
@@ -164,13 +199,35 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
 
     t, rec = _small_record(3000, seed=1)
     csv = tmp_path / "train.csv"
-    cols = np.column_stack([t, rec.current_A, rec.current_true_A, rec.voltage_V,
-                            rec.temperature_C, rec.soc])
-    np.savetxt(csv, cols, delimiter=",", comments="",
-               header="time_s,current_A,current_true_A,voltage_V,temperature_C,soc")
+    cols = np.column_stack(
+        [t, rec.current_A, rec.current_true_A, rec.voltage_V, rec.temperature_C, rec.soc]
+    )
+    np.savetxt(
+        csv,
+        cols,
+        delimiter=",",
+        comments="",
+        header="time_s,current_A,current_true_A,voltage_V,temperature_C,soc",
+    )
     out = tmp_path / "m.json"
-    rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out), "--seed", "5",
-               "--epochs", "3", "--loop-tau-s", "200", "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--layout",
+            "1",
+            "--data",
+            str(csv),
+            "--out",
+            str(out),
+            "--seed",
+            "5",
+            "--epochs",
+            "3",
+            "--loop-tau-s",
+            "200",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     model = load_model(out)
@@ -183,8 +240,22 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
     assert tr["voltage_soc"]["epochs"] <= 3
     assert tr["config"]["method"] == "structured" and tr["config"]["loop_tau_s"] == 200.0
     assert tr["command"].endswith("--loop-tau-s 200")
-    rc = main(["train", "--layout", "1", "--data", str(csv), "--out", str(out),
-               "--tau-s", "-5", "--method", "observer", "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--layout",
+            "1",
+            "--data",
+            str(csv),
+            "--out",
+            str(out),
+            "--tau-s",
+            "-5",
+            "--method",
+            "observer",
+            "--no-progress",
+        ]
+    )
     assert rc == 2
     assert "tau_s must be > 0, got -5.0" in capsys.readouterr().err
 
@@ -192,8 +263,17 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
 def test_train_cli_missing_data_is_one_line_error(tmp_path, capsys):
     from nodes.cli import main
 
-    rc = main(["train", "--layout", "1", "--data", str(tmp_path / "nope.csv"),
-               "--out", str(tmp_path / "m.json")])
+    rc = main(
+        [
+            "train",
+            "--layout",
+            "1",
+            "--data",
+            str(tmp_path / "nope.csv"),
+            "--out",
+            str(tmp_path / "m.json"),
+        ]
+    )
     assert rc == 2
     assert "training data not found" in capsys.readouterr().err
 
@@ -229,6 +309,7 @@ def test_loop_filtered_jacobian_matches_finite_differences():
 
     def res(t):
         from training.narx_torch import forward
+
         with torch.no_grad():
             return loop_filter(forward(torch.from_numpy(t), z, 4).numpy() - y, k)
 
@@ -242,8 +323,16 @@ def test_structured_training_gives_the_asked_loop_time_constant():
     from nodes.estimator.narx import loop_diagnostics
 
     t, rec = _small_record(6000, seed=2)
-    cfg = TrainConfig(seed=1, loop_tau_s=150.0, voltage_epochs=20, filtered_epochs=5,
-                      replay_copies=2, replay_checks=1, replay_samples=800, progress=False)
+    cfg = TrainConfig(
+        seed=1,
+        loop_tau_s=150.0,
+        voltage_epochs=20,
+        filtered_epochs=5,
+        replay_copies=2,
+        replay_checks=1,
+        replay_samples=800,
+        progress=False,
+    )
     arch = layout_architecture(1, temperature=True)
     m1 = train_narx(arch, t, rec, cfg)
     m2 = train_narx(arch, t, rec, cfg)
@@ -264,10 +353,22 @@ def test_replay_copies_are_the_pack_model_from_other_states():
     from training.augment import replay_copies
 
     _, rec = _small_record(6000, seed=3)
-    out = replay_copies(rec.current_true_A, rec.current_A, 3, np.random.default_rng(5),
-                        chunk_samples=2000, soc_range=(0.3, 0.9))
-    again = replay_copies(rec.current_true_A, rec.current_A, 3, np.random.default_rng(5),
-                          chunk_samples=2000, soc_range=(0.3, 0.9))
+    out = replay_copies(
+        rec.current_true_A,
+        rec.current_A,
+        3,
+        np.random.default_rng(5),
+        chunk_samples=2000,
+        soc_range=(0.3, 0.9),
+    )
+    again = replay_copies(
+        rec.current_true_A,
+        rec.current_A,
+        3,
+        np.random.default_rng(5),
+        chunk_samples=2000,
+        soc_range=(0.3, 0.9),
+    )
     assert all(np.array_equal(x[1], y[1]) for x, y in zip(out, again, strict=True))
     for cur_meas, v, temp, soc in out:
         assert cur_meas.shape == v.shape == temp.shape == soc.shape == (2000,)

@@ -119,8 +119,10 @@ def replay_copies(
     while len(out) < n_copies:
         tries += 1
         if tries > 50 * max(n_copies, 1):
-            raise ValueError(f"no chunk of {chunk_samples} samples of the record stays inside "
-                             f"the SOC range {soc_range}: use shorter chunks")
+            raise ValueError(
+                f"no chunk of {chunk_samples} samples of the record stays inside "
+                f"the SOC range {soc_range}: use shorter chunks"
+            )
         k0 = int(rng.integers(0, n - chunk_samples))
         c = cur[k0 : k0 + chunk_samples]
         dsoc = -np.cumsum(c) * dt_s / q
@@ -133,6 +135,12 @@ def replay_copies(
         sim = PackModel(params, soc0, t0, ambient_C).simulate(c, dt_s)
         if sim["flags"].any():
             continue
-        out.append((meas[k0 : k0 + chunk_samples].copy(), sim["voltage_V"], sim["temperature_C"],
-                    sim["soc"]))
+        out.append(
+            (
+                meas[k0 : k0 + chunk_samples].copy(),
+                sim["voltage_V"],
+                sim["temperature_C"],
+                sim["soc"],
+            )
+        )
     return out

@@ -32,66 +32,139 @@ log = logging.getLogger(__name__)
 
 #: TrainConfig fields settable from the command line: (field, flag, type, help)
 TRAIN_OPTIONS = (
-    ("loop_tau_s", "--loop-tau-s", float,
-     "structured: time constant [s] with which the loop pulls an error back (default 300; "
-     "recovery from 0.1 off takes about 1.6×)"),
-    ("filtered_epochs", "--filtered-epochs", int,
-     "structured: LM epochs on the loop-filtered error (default 100; 0 keeps the pointwise fit)"),
-    ("replay_copies", "--replay", int,
-     "structured: chunks of the training current replayed through the pack model from other "
-     "initial SOC and temperature, as extra records (default 6)"),
-    ("replay_checks", "--replay-checks", int,
-     "structured: fresh replayed chunks in the early stopping (default 3)"),
-    ("tau_s", "--tau-s", float,
-     "observer: time constant [s] with which a fed-back SOC error near the truth is pulled back "
-     "(default 1000)"),
-    ("band", "--band", float,
-     "observer: |error| [fraction] beyond which the fast pull acts (default 0.01)"),
-    ("tau_band_s", "--tau-band-s", float,
-     "observer: time constant [s] of the fast pull (default 400)"),
-    ("feedback_offset", "--feedback-offset", float,
-     "observer: largest fed-back SOC error trained on [fraction] (default 0.15)"),
-    ("exact_weight", "--exact-weight", float,
-     "observer: weight of the rows fed back the true SOC (default 1)"),
+    (
+        "loop_tau_s",
+        "--loop-tau-s",
+        float,
+        "structured: time constant [s] with which the loop pulls an error back (default 300; "
+        "recovery from 0.1 off takes about 1.6×)",
+    ),
+    (
+        "filtered_epochs",
+        "--filtered-epochs",
+        int,
+        "structured: LM epochs on the loop-filtered error (default 100; 0 keeps the pointwise fit)",
+    ),
+    (
+        "replay_copies",
+        "--replay",
+        int,
+        "structured: chunks of the training current replayed through the pack model from other "
+        "initial SOC and temperature, as extra records (default 6)",
+    ),
+    (
+        "replay_checks",
+        "--replay-checks",
+        int,
+        "structured: fresh replayed chunks in the early stopping (default 3)",
+    ),
+    (
+        "tau_s",
+        "--tau-s",
+        float,
+        "observer: time constant [s] with which a fed-back SOC error near the truth is pulled back "
+        "(default 1000)",
+    ),
+    (
+        "band",
+        "--band",
+        float,
+        "observer: |error| [fraction] beyond which the fast pull acts (default 0.01)",
+    ),
+    (
+        "tau_band_s",
+        "--tau-band-s",
+        float,
+        "observer: time constant [s] of the fast pull (default 400)",
+    ),
+    (
+        "feedback_offset",
+        "--feedback-offset",
+        float,
+        "observer: largest fed-back SOC error trained on [fraction] (default 0.15)",
+    ),
+    (
+        "exact_weight",
+        "--exact-weight",
+        float,
+        "observer: weight of the rows fed back the true SOC (default 1)",
+    ),
 )
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--layout", type=int, choices=(1, 2), required=True,
-                        help="network layout: 1 (I, V; 11 neurons) or 2 (I, V and 500-sample "
-                             "means, delays 0:1 / 1:2; 6 neurons)")
-    parser.add_argument("--data", type=Path, default=paths.data_dir() / "train.csv",
-                        help="training dataset CSV (default: ./data/train.csv)")
+    parser.add_argument(
+        "--layout",
+        type=int,
+        choices=(1, 2),
+        required=True,
+        help="network layout: 1 (I, V; 11 neurons) or 2 (I, V and 500-sample "
+        "means, delays 0:1 / 1:2; 6 neurons)",
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=paths.data_dir() / "train.csv",
+        help="training dataset CSV (default: ./data/train.csv)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="artifact to write (.json)")
-    parser.add_argument("--seed", type=int_at_least(0), default=0,
-                        help="random seed (default 0)")
-    parser.add_argument("--method", choices=("structured", "open-loop", "observer", "closed-loop"),
-                        default="structured",
-                        help="structured (default): a coulomb-count neuron plus a voltage-based "
-                             "SOC fitted by LM, pulling with --loop-tau-s; open-loop: the paper's "
-                             "teacher forcing; observer: matched feedback perturbation; "
-                             "closed-loop: observer + LM on closed-loop windows")
-    parser.add_argument("--no-temperature", action="store_true",
-                        help="inputs as in the paper (I, V) without the cell temperature")
-    parser.add_argument("--hidden", type=int_at_least(1), default=None,
-                        help="hidden neurons (layout default)")
-    parser.add_argument("--epochs", type=int_at_least(0), default=None,
-                        help="LM epoch limit (open-loop: 3000; observer and structured's "
-                             "pointwise stage: 300)")
-    parser.add_argument("--closed-loop-epochs", type=int_at_least(0), default=None,
-                        help="LM epoch limit of the closed-loop stage (default 30)")
-    parser.add_argument("--starts", type=int_at_least(1), default=1,
-                        help="fits from independent starts; the one with the best closed-loop "
-                             "validation (training record and fresh temperature-augmented "
-                             "copies of it) is kept (default 1)")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--method",
+        choices=("structured", "open-loop", "observer", "closed-loop"),
+        default="structured",
+        help="structured (default): a coulomb-count neuron plus a voltage-based "
+        "SOC fitted by LM, pulling with --loop-tau-s; open-loop: the paper's "
+        "teacher forcing; observer: matched feedback perturbation; "
+        "closed-loop: observer + LM on closed-loop windows",
+    )
+    parser.add_argument(
+        "--no-temperature",
+        action="store_true",
+        help="inputs as in the paper (I, V) without the cell temperature",
+    )
+    parser.add_argument(
+        "--hidden", type=int_at_least(1), default=None, help="hidden neurons (layout default)"
+    )
+    parser.add_argument(
+        "--epochs",
+        type=int_at_least(0),
+        default=None,
+        help="LM epoch limit (open-loop: 3000; observer and structured's pointwise stage: 300)",
+    )
+    parser.add_argument(
+        "--closed-loop-epochs",
+        type=int_at_least(0),
+        default=None,
+        help="LM epoch limit of the closed-loop stage (default 30)",
+    )
+    parser.add_argument(
+        "--starts",
+        type=int_at_least(1),
+        default=1,
+        help="fits from independent starts; the one with the best closed-loop "
+        "validation (training record and fresh temperature-augmented "
+        "copies of it) is kept (default 1)",
+    )
     for key, flag, kind, text in TRAIN_OPTIONS:
         parser.add_argument(flag, dest=key, type=kind, default=None, help=text)
-    parser.add_argument("--augment-rc", action="store_true",
-                        help="temperature-augmented copies also move the RC-branch voltage")
-    parser.add_argument("--jacobian", choices=("analytic", "torch"), default="analytic",
-                        help="teacher-forced Jacobian: closed form or torch.func (same values)")
-    parser.add_argument("--threads", type=int_at_least(1), default=1,
-                        help="torch threads (default 1; more threads sum in another order)")
+    parser.add_argument(
+        "--augment-rc",
+        action="store_true",
+        help="temperature-augmented copies also move the RC-branch voltage",
+    )
+    parser.add_argument(
+        "--jacobian",
+        choices=("analytic", "torch"),
+        default="analytic",
+        help="teacher-forced Jacobian: closed form or torch.func (same values)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int_at_least(1),
+        default=1,
+        help="torch threads (default 1; more threads sum in another order)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -103,8 +176,11 @@ def train_command(args: argparse.Namespace) -> str:
         cmd += f" --method {args.method}"
     if args.no_temperature:
         cmd += " --no-temperature"
-    for flag, value in (("--hidden", args.hidden), ("--epochs", args.epochs),
-                        ("--closed-loop-epochs", args.closed_loop_epochs)):
+    for flag, value in (
+        ("--hidden", args.hidden),
+        ("--epochs", args.epochs),
+        ("--closed-loop-epochs", args.closed_loop_epochs),
+    ):
         if value is not None:
             cmd += f" {flag} {value}"
     if args.starts != 1:
@@ -130,21 +206,30 @@ def run(args: argparse.Namespace) -> int:
     from training.train import Record, TrainConfig, file_sha256, train_narx
 
     if not args.data.is_file():
-        raise UserError(f"training data not found: {args.data} "
-                        "(create it with: soc-hil datasets --out data)")
+        raise UserError(
+            f"training data not found: {args.data} (create it with: soc-hil datasets --out data)"
+        )
     torch.set_num_threads(args.threads)
     try:
         ds = load_csv(args.data)
     except ValueError as exc:
         raise UserError(f"bad --data: {exc}") from None
-    arch = layout_architecture(args.layout, hidden=args.hidden,
-                               temperature=not args.no_temperature)
-    overrides: dict = {"seed": args.seed, "method": args.method, "jacobian": args.jacobian,
-                       "progress": not args.no_progress, "starts": args.starts,
-                       "max_attempts": max(3, args.starts), "augment_rc": args.augment_rc}
+    arch = layout_architecture(args.layout, hidden=args.hidden, temperature=not args.no_temperature)
+    overrides: dict = {
+        "seed": args.seed,
+        "method": args.method,
+        "jacobian": args.jacobian,
+        "progress": not args.no_progress,
+        "starts": args.starts,
+        "max_attempts": max(3, args.starts),
+        "augment_rc": args.augment_rc,
+    }
     if args.epochs is not None:
-        overrides[{"open-loop": "epochs", "structured": "voltage_epochs"}.get(
-            args.method, "observer_epochs")] = args.epochs
+        overrides[
+            {"open-loop": "epochs", "structured": "voltage_epochs"}.get(
+                args.method, "observer_epochs"
+            )
+        ] = args.epochs
     if args.closed_loop_epochs is not None:
         overrides["closed_loop_epochs"] = args.closed_loop_epochs
     for key, _flag, _kind, _text in TRAIN_OPTIONS:
@@ -156,16 +241,27 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
-    model = train_narx(arch, ds.time_s,
-                       Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc,
-                              ds.current_true_A),
-                       cfg, data_info)
+    model = train_narx(
+        arch,
+        ds.time_s,
+        Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.current_true_A),
+        cfg,
+        data_info,
+    )
     seconds = time.perf_counter() - t0
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs
     model.training["command"] = train_command(args)
     save_model(model, args.out)
     fit = model.training["train_record_closed_loop"]
-    print(json.dumps({"out": str(args.out), "model_id": model.model_id,
-                      "seconds": round(seconds, 1), "train_closed_loop_mape": fit["mape"],
-                      "train_closed_loop_mspe": fit["mspe"]}))
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "model_id": model.model_id,
+                "seconds": round(seconds, 1),
+                "train_closed_loop_mape": fit["mape"],
+                "train_closed_loop_mspe": fit["mspe"],
+            }
+        )
+    )
     return 0

@@ -22,8 +22,9 @@ __all__ = ["Windows", "make_windows", "closed_loop"]
 class Windows:
     """Closed-loop training windows: inputs, initial fed-back values, targets and weights."""
 
-    def __init__(self, x_in: np.ndarray, y_init: np.ndarray, target: np.ndarray,
-                 weight: np.ndarray) -> None:
+    def __init__(
+        self, x_in: np.ndarray, y_init: np.ndarray, target: np.ndarray, weight: np.ndarray
+    ) -> None:
         self.x_in = np.ascontiguousarray(x_in)  # (B, L, R_in) scaled input regressors
         self.y_init = np.ascontiguousarray(y_init)  # (B, D) scaled, column k = y(t0-1-k)
         self.target = np.ascontiguousarray(target)  # (B, L) scaled reference

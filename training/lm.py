@@ -41,8 +41,10 @@ class LMConfig:
         if self.epochs < 0:
             raise ValueError(f"epochs must be ≥ 0, got {self.epochs!r}")
         if not (self.mu > 0 and 0 < self.mu_dec < 1 < self.mu_inc and self.mu_max > self.mu):
-            raise ValueError(f"bad mu settings: mu={self.mu}, mu_dec={self.mu_dec}, "
-                             f"mu_inc={self.mu_inc}, mu_max={self.mu_max}")
+            raise ValueError(
+                f"bad mu settings: mu={self.mu}, mu_dec={self.mu_dec}, "
+                f"mu_inc={self.mu_inc}, mu_max={self.mu_max}"
+            )
         if self.max_fail < 1:
             raise ValueError(f"max_fail must be ≥ 1, got {self.max_fail!r}")
 
@@ -83,8 +85,13 @@ def levenberg_marquardt(
     history: list[dict] = []
     reason = "epochs"
     epoch = 0
-    bar = tqdm(total=cfg.epochs, desc=cfg.desc, disable=None if cfg.progress else True,
-               leave=False, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.epochs,
+        desc=cfg.desc,
+        disable=None if cfg.progress else True,
+        leave=False,
+        dynamic_ncols=True,
+    )
     try:
         for epoch in range(1, cfg.epochs + 1):
             if perf <= cfg.goal:
@@ -141,7 +148,22 @@ def levenberg_marquardt(
         theta = best_theta
         e = residual(theta)
         perf = float(np.mean(e * e))
-    log.info("%s: stop=%s after %s epochs, mse=%.3e, best val=%.3e (epoch %s)",
-             cfg.desc, reason, epoch, perf, best_val, best_epoch)
-    return LMResult(theta=theta, epochs=epoch, stop_reason=reason, train_mse=perf,
-                    val_mse=float(best_val), best_epoch=best_epoch, mu=mu, history=history)
+    log.info(
+        "%s: stop=%s after %s epochs, mse=%.3e, best val=%.3e (epoch %s)",
+        cfg.desc,
+        reason,
+        epoch,
+        perf,
+        best_val,
+        best_epoch,
+    )
+    return LMResult(
+        theta=theta,
+        epochs=epoch,
+        stop_reason=reason,
+        train_mse=perf,
+        val_mse=float(best_val),
+        best_epoch=best_epoch,
+        mu=mu,
+        history=history,
+    )

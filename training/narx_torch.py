@@ -31,9 +31,9 @@ def unflatten(theta: torch.Tensor, hidden: int, n_regressors: int):
 
 def flatten(W1, b1, W2, b2) -> np.ndarray:
     """Flat float64 parameter vector from the four arrays."""
-    return np.concatenate(
-        [np.ravel(W1), np.ravel(b1), np.ravel(W2), np.atleast_1d(b2)]
-    ).astype(np.float64)
+    return np.concatenate([np.ravel(W1), np.ravel(b1), np.ravel(W2), np.atleast_1d(b2)]).astype(
+        np.float64
+    )
 
 
 def forward(theta: torch.Tensor, z: torch.Tensor, hidden: int) -> torch.Tensor:

@@ -123,8 +123,16 @@ class TrainConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.jacobian not in ("analytic", "torch"):
             raise ValueError(f"jacobian must be 'analytic' or 'torch', got {self.jacobian!r}")
-        for name in ("epochs", "observer_epochs", "closed_loop_epochs", "temperature_copies",
-                     "voltage_epochs", "filtered_epochs", "replay_copies", "replay_checks"):
+        for name in (
+            "epochs",
+            "observer_epochs",
+            "closed_loop_epochs",
+            "temperature_copies",
+            "voltage_epochs",
+            "filtered_epochs",
+            "replay_copies",
+            "replay_checks",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
         for name in ("row_stride", "score_stride", "filter_stride", "replay_samples"):
@@ -139,8 +147,9 @@ class TrainConfig:
         if self.starts < 1:
             raise ValueError(f"starts must be ≥ 1, got {self.starts!r}")
         if self.max_attempts < self.starts:
-            raise ValueError(f"max_attempts must be ≥ starts ({self.starts}), "
-                             f"got {self.max_attempts!r}")
+            raise ValueError(
+                f"max_attempts must be ≥ starts ({self.starts}), got {self.max_attempts!r}"
+            )
         if not self.accept_mape > 0:
             raise ValueError(f"accept_mape must be > 0, got {self.accept_mape!r}")
         if self.window < 10:
@@ -182,8 +191,16 @@ class _Scaled:
         self.ys = ys
 
 
-def _teacher_rows(arch, recs: list[_Scaled], cfg: TrainConfig, rng, period: float,
-                  y_span: float, observer: bool, stride: int):
+def _teacher_rows(
+    arch,
+    recs: list[_Scaled],
+    cfg: TrainConfig,
+    rng,
+    period: float,
+    y_span: float,
+    observer: bool,
+    stride: int,
+):
     """Teacher-forced regressor rows and targets of all records (optionally perturbed)."""
     depth = max(max(arch.input_delays), max(arch.output_delays))
     n_fb = len(arch.output_delays)
@@ -237,12 +254,19 @@ def _lm_teacher(arch, z_all, t_all, sw_all, theta0, epochs, cfg: TrainConfig, rn
     def val(theta):
         return float(np.mean(((out(theta, z_va) - t_va) * s_va) ** 2))
 
-    lm = levenberg_marquardt(theta0, res_jac, res, val,
-                             LMConfig(epochs=epochs, progress=cfg.progress, desc=desc))
+    lm = levenberg_marquardt(
+        theta0, res_jac, res, val, LMConfig(epochs=epochs, progress=cfg.progress, desc=desc)
+    )
     test_mse = float(np.mean(((out(lm.theta, z_te) - t_te) * s_te) ** 2))
-    info = {"rows": int(t_all.size), "epochs": lm.epochs, "stop": lm.stop_reason,
-            "best_epoch": lm.best_epoch, "train_mse": lm.train_mse, "val_mse": lm.val_mse,
-            "test_mse": test_mse}
+    info = {
+        "rows": int(t_all.size),
+        "epochs": lm.epochs,
+        "stop": lm.stop_reason,
+        "best_epoch": lm.best_epoch,
+        "train_mse": lm.train_mse,
+        "val_mse": lm.val_mse,
+        "test_mse": test_mse,
+    }
     return lm.theta, info
 
 
@@ -274,10 +298,12 @@ def _lm_closed_loop(arch, recs: list[_Scaled], theta, cfg: TrainConfig, rng, per
             st = np.array([blocks[k][1] for k in sel] * copies)
             off = np.concatenate([np.zeros(len(sel)), offs[sel]][:copies])
             parts.append(make_windows(x_ins[j], recs[j].ys, st, length, depth, off, grace))
-        w = Windows(np.concatenate([p.x_in for p in parts]),
-                    np.concatenate([p.y_init for p in parts]),
-                    np.concatenate([p.target for p in parts]),
-                    np.concatenate([p.weight for p in parts]))
+        w = Windows(
+            np.concatenate([p.x_in for p in parts]),
+            np.concatenate([p.y_init for p in parts]),
+            np.concatenate([p.target for p in parts]),
+            np.concatenate([p.weight for p in parts]),
+        )
         if cfg.score_stride > 1:
             keep = (np.arange(length) % cfg.score_stride) == cfg.score_stride - 1
             w = Windows(w.x_in, w.y_init, w.target, w.weight * keep[None, :])
@@ -297,12 +323,27 @@ def _lm_closed_loop(arch, recs: list[_Scaled], theta, cfg: TrainConfig, rng, per
         y, _ = closed_loop(th, arch, w_va, jacobian=False)
         return w_va.mse(y) if np.all(np.isfinite(y)) else math.inf
 
-    lm = levenberg_marquardt(theta, res_jac, res, val,
-                             LMConfig(epochs=cfg.closed_loop_epochs, progress=cfg.progress,
-                                      desc=f"layout{arch.layout} closed-loop LM"))
-    info = {"windows_train": int(w_tr.shape[0]), "windows_val": int(w_va.shape[0]),
-            "window": length, "epochs": lm.epochs, "stop": lm.stop_reason,
-            "best_epoch": lm.best_epoch, "train_mse": lm.train_mse, "val_mse": lm.val_mse}
+    lm = levenberg_marquardt(
+        theta,
+        res_jac,
+        res,
+        val,
+        LMConfig(
+            epochs=cfg.closed_loop_epochs,
+            progress=cfg.progress,
+            desc=f"layout{arch.layout} closed-loop LM",
+        ),
+    )
+    info = {
+        "windows_train": int(w_tr.shape[0]),
+        "windows_val": int(w_va.shape[0]),
+        "window": length,
+        "epochs": lm.epochs,
+        "stop": lm.stop_reason,
+        "best_epoch": lm.best_epoch,
+        "train_mse": lm.train_mse,
+        "val_mse": lm.val_mse,
+    }
     return lm.theta, info
 
 
@@ -314,8 +355,9 @@ def _current_column(arch) -> int:
 def coulomb_fit(arch, rec: _Scaled) -> tuple[float, float]:
     """Least-squares ``(a, b)`` of the scaled SOC step ``y(t) − y(t−1) ≈ a·I(t) + b``."""
     i_s = rec.xs[1:, arch.inputs.index("current_A")]
-    a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), np.diff(rec.ys),
-                           rcond=None)[0]
+    a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), np.diff(rec.ys), rcond=None)[
+        0
+    ]
     return float(a), float(b)
 
 
@@ -324,8 +366,9 @@ def loop_filter(x: np.ndarray, k: float) -> np.ndarray:
     return lfilter([k], [1.0, -(1.0 - k)], x, axis=0)
 
 
-def structured_theta(arch, theta_v: np.ndarray, k: float, coulomb: tuple[float, float],
-                     gain: float) -> np.ndarray:
+def structured_theta(
+    arch, theta_v: np.ndarray, k: float, coulomb: tuple[float, float], gain: float
+) -> np.ndarray:
     """Flat θ of the structured network from the voltage-based SOC's θ (``hidden − 1`` neurons).
 
     Neuron ``hidden − 1`` carries ``(1 − k)·y(t−1) + a·I(t) + b`` through tanh at input weight
@@ -349,8 +392,15 @@ def structured_theta(arch, theta_v: np.ndarray, k: float, coulomb: tuple[float, 
     return flatten(W1, b1, W2, k * float(theta_v[-1]))
 
 
-def _fit_structured(arch, recs: list[_Scaled], val_recs: list[_Scaled], cfg: TrainConfig, rng,
-                    period: float, report: dict) -> np.ndarray:
+def _fit_structured(
+    arch,
+    recs: list[_Scaled],
+    val_recs: list[_Scaled],
+    cfg: TrainConfig,
+    rng,
+    period: float,
+    report: dict,
+) -> np.ndarray:
     if "current_A" not in arch.inputs or 0 not in arch.input_delays or 1 not in arch.output_delays:
         raise ValueError("the structured method needs current_A at delay 0 and SOC(t-1) fed back")
     if arch.hidden < 2:
@@ -364,15 +414,25 @@ def _fit_structured(arch, recs: list[_Scaled], val_recs: list[_Scaled], cfg: Tra
     z_all = np.concatenate([z[:: cfg.row_stride] for z in z_recs])
     t_all = np.concatenate([y[:: cfg.row_stride] for y in y_recs])
     theta_v = nguyen_widrow(arch_v.hidden, r_in, rng)
-    theta_v, report["voltage_soc"] = _lm_teacher(arch_v, z_all, t_all, np.ones(t_all.size),
-                                                 theta_v, cfg.voltage_epochs, cfg, rng,
-                                                 f"{name} voltage-based SOC LM")
+    theta_v, report["voltage_soc"] = _lm_teacher(
+        arch_v,
+        z_all,
+        t_all,
+        np.ones(t_all.size),
+        theta_v,
+        cfg.voltage_epochs,
+        cfg,
+        rng,
+        f"{name} voltage-based SOC LM",
+    )
     k = period / cfg.loop_tau_s
     if cfg.filtered_epochs:
         hid = arch_v.hidden
         z_t = [torch.from_numpy(z) for z in z_recs]
-        z_v = [torch.from_numpy(np.ascontiguousarray(regressors(arch, r.xs, r.ys)[depth:, :r_in]))
-               for r in val_recs]
+        z_v = [
+            torch.from_numpy(np.ascontiguousarray(regressors(arch, r.xs, r.ys)[depth:, :r_in]))
+            for r in val_recs
+        ]
         y_v = [r.ys[depth:] for r in val_recs]
         step = cfg.filter_stride
 
@@ -381,32 +441,53 @@ def _fit_structured(arch, recs: list[_Scaled], val_recs: list[_Scaled], cfg: Tra
                 return forward(torch.from_numpy(theta), z, hid).numpy()
 
         def res(theta, zs=z_t, ys=y_recs):
-            return np.concatenate([loop_filter(out(theta, z) - y, k)[::step]
-                                   for z, y in zip(zs, ys, strict=True)])
+            return np.concatenate(
+                [loop_filter(out(theta, z) - y, k)[::step] for z, y in zip(zs, ys, strict=True)]
+            )
 
         def res_jac(theta):
             th = torch.from_numpy(theta)
-            jac = np.concatenate([loop_filter(jacobian_analytic(th, z, hid).numpy(), k)[::step]
-                                  for z in z_t])
+            jac = np.concatenate(
+                [loop_filter(jacobian_analytic(th, z, hid).numpy(), k)[::step] for z in z_t]
+            )
             return res(theta), jac
 
         def val(theta):
             return float(np.mean(res(theta, z_v, y_v) ** 2))
 
-        lm = levenberg_marquardt(theta_v, res_jac, res, val,
-                                 LMConfig(epochs=cfg.filtered_epochs, progress=cfg.progress,
-                                          desc=f"{name} loop-filtered LM"))
+        lm = levenberg_marquardt(
+            theta_v,
+            res_jac,
+            res,
+            val,
+            LMConfig(
+                epochs=cfg.filtered_epochs, progress=cfg.progress, desc=f"{name} loop-filtered LM"
+            ),
+        )
         theta_v = lm.theta
-        report["loop_filtered"] = {"rows": int(res(theta_v).size), "epochs": lm.epochs,
-                                   "stop": lm.stop_reason, "best_epoch": lm.best_epoch,
-                                   "train_mse": lm.train_mse, "val_mse": lm.val_mse}
+        report["loop_filtered"] = {
+            "rows": int(res(theta_v).size),
+            "epochs": lm.epochs,
+            "stop": lm.stop_reason,
+            "best_epoch": lm.best_epoch,
+            "train_mse": lm.train_mse,
+            "val_mse": lm.val_mse,
+        }
     coulomb = coulomb_fit(arch, recs[0])
     report["coulomb"] = {"a": coulomb[0], "b": coulomb[1], "loop_tau_s": cfg.loop_tau_s}
     return structured_theta(arch, theta_v, k, coulomb, cfg.coulomb_input_gain)
 
 
-def _fit(arch, recs, cfg: TrainConfig, rng, period: float, y_span: float,
-         report: dict, val_recs: list | None = None) -> np.ndarray:
+def _fit(
+    arch,
+    recs,
+    cfg: TrainConfig,
+    rng,
+    period: float,
+    y_span: float,
+    report: dict,
+    val_recs: list | None = None,
+) -> np.ndarray:
     """One training run of the configured method from a Nguyen–Widrow start; flat θ."""
     if cfg.method == "structured":
         return _fit_structured(arch, recs, val_recs or recs[:1], cfg, rng, period, report)
@@ -414,25 +495,31 @@ def _fit(arch, recs, cfg: TrainConfig, rng, period: float, y_span: float,
     name = f"layout{arch.layout}"
     if cfg.method == "open-loop":
         z, t, sw = _teacher_rows(arch, recs, cfg, rng, period, y_span, False, 1)
-        theta, report["open_loop"] = _lm_teacher(arch, z, t, sw, theta0, cfg.epochs, cfg, rng,
-                                                 f"{name} open-loop LM")
+        theta, report["open_loop"] = _lm_teacher(
+            arch, z, t, sw, theta0, cfg.epochs, cfg, rng, f"{name} open-loop LM"
+        )
         return theta
     if cfg.warm_start_epochs:
-        z, t, sw = _teacher_rows(arch, recs[:1], cfg, rng, period, y_span, False,
-                                 cfg.row_stride)
-        theta0, report["warm_start"] = _lm_teacher(arch, z, t, sw, theta0, cfg.warm_start_epochs,
-                                                   cfg, rng, f"{name} open-loop LM")
+        z, t, sw = _teacher_rows(arch, recs[:1], cfg, rng, period, y_span, False, cfg.row_stride)
+        theta0, report["warm_start"] = _lm_teacher(
+            arch, z, t, sw, theta0, cfg.warm_start_epochs, cfg, rng, f"{name} open-loop LM"
+        )
     z, t, sw = _teacher_rows(arch, recs, cfg, rng, period, y_span, True, cfg.row_stride)
-    theta, report["observer"] = _lm_teacher(arch, z, t, sw, theta0, cfg.observer_epochs, cfg,
-                                            rng, f"{name} observer LM")
+    theta, report["observer"] = _lm_teacher(
+        arch, z, t, sw, theta0, cfg.observer_epochs, cfg, rng, f"{name} observer LM"
+    )
     if cfg.method == "closed-loop" and cfg.closed_loop_epochs > 0:
-        theta, report["closed_loop"] = _lm_closed_loop(arch, recs, theta, cfg, rng, period,
-                                                       y_span)
+        theta, report["closed_loop"] = _lm_closed_loop(arch, recs, theta, cfg, rng, period, y_span)
     return theta
 
 
-def train_narx(arch: NarxArchitecture, time_s, record: Record,
-               cfg: TrainConfig = TrainConfig(), data_info: dict | None = None) -> NarxModel:
+def train_narx(
+    arch: NarxArchitecture,
+    time_s,
+    record: Record,
+    cfg: TrainConfig = TrainConfig(),
+    data_info: dict | None = None,
+) -> NarxModel:
     """Train a NARX network on one record; returns the model (training report in ``.training``)."""
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)
@@ -446,41 +533,77 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
     if np.any(x_max <= x_min) or y_max <= y_min:
         raise ValueError("training data has a constant input or SOC: cannot scale to [-1, 1]")
     ys = scale(soc, y_min, y_max)
-    recs = [_Scaled(arch, (x_min, x_max), record.current_A, record.voltage_V,
-                    record.temperature_C, ys)]
+    recs = [
+        _Scaled(arch, (x_min, x_max), record.current_A, record.voltage_V, record.temperature_C, ys)
+    ]
     uses_temp = "temperature_C" in arch.inputs
     n_copies = cfg.temperature_copies if (uses_temp and cfg.method != "open-loop") else 0
     cur_true = record.current_true_A if record.current_true_A is not None else record.current_A
     if n_copies:
-        for v2, t2 in temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
-                                         n_copies, rng, rc=cfg.augment_rc, dt_s=period):
+        for v2, t2 in temperature_copies(
+            soc,
+            cur_true,
+            record.voltage_V,
+            record.temperature_C,
+            n_copies,
+            rng,
+            rc=cfg.augment_rc,
+            dt_s=period,
+        ):
             recs.append(_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys))
 
     def replayed(n: int, rng_r: np.random.Generator) -> list[_Scaled]:
-        return [_Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max))
-                for c2, v2, t2, s2 in replay_copies(cur_true, record.current_A, n, rng_r,
-                                                    cfg.replay_samples, (y_min, y_max),
-                                                    dt_s=period)]
+        return [
+            _Scaled(arch, (x_min, x_max), c2, v2, t2, scale(s2, y_min, y_max))
+            for c2, v2, t2, s2 in replay_copies(
+                cur_true,
+                record.current_A,
+                n,
+                rng_r,
+                cfg.replay_samples,
+                (y_min, y_max),
+                dt_s=period,
+            )
+        ]
 
     if cfg.replay_copies and cfg.method == "structured":
         recs += replayed(cfg.replay_copies, rng)
     val_recs = []
     if cfg.method == "structured":
         # early stopping of the loop-filtered fit: a copy neither trained on nor used in checks
-        copies = temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C, 1,
-                                    np.random.default_rng([cfg.seed, 3000]), rc=cfg.augment_rc,
-                                    dt_s=period) if n_copies else []
-        val_recs = [_Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys)
-                    for v2, t2 in copies]
+        copies = (
+            temperature_copies(
+                soc,
+                cur_true,
+                record.voltage_V,
+                record.temperature_C,
+                1,
+                np.random.default_rng([cfg.seed, 3000]),
+                rc=cfg.augment_rc,
+                dt_s=period,
+            )
+            if n_copies
+            else []
+        )
+        val_recs = [
+            _Scaled(arch, (x_min, x_max), record.current_A, v2, t2, ys) for v2, t2 in copies
+        ]
         if cfg.replay_checks:
             val_recs += replayed(cfg.replay_checks, np.random.default_rng([cfg.seed, 4000]))
     # Validation of whole fits (which start is kept): closed loop over the training record and
     # over fresh temperature-augmented copies of it (shifts not trained on), from the true SOC.
     checks = [(record.voltage_V, record.temperature_C)]
     if n_copies and cfg.select_copies:
-        checks += temperature_copies(soc, cur_true, record.voltage_V, record.temperature_C,
-                                     cfg.select_copies, np.random.default_rng([cfg.seed, 1000]),
-                                     rc=cfg.augment_rc, dt_s=period)
+        checks += temperature_copies(
+            soc,
+            cur_true,
+            record.voltage_V,
+            record.temperature_C,
+            cfg.select_copies,
+            np.random.default_rng([cfg.seed, 1000]),
+            rc=cfg.augment_rc,
+            dt_s=period,
+        )
     attempts = 1 if cfg.method == "open-loop" else cfg.max_attempts
     starts = 1 if cfg.method == "open-loop" else cfg.starts
     best: tuple[float, NarxModel, dict] | None = None
@@ -492,14 +615,25 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         theta = _fit(arch, recs, cfg, rng_a, period, y_max - y_min, report, val_recs)
         h, r = arch.hidden, arch.n_regressors
         i = h * r
-        model = NarxModel(arch=arch, x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max,
-                          W1=theta[:i].reshape(h, r), b1=theta[i : i + h],
-                          W2=theta[i + h : i + 2 * h], b2=float(theta[i + 2 * h]))
+        model = NarxModel(
+            arch=arch,
+            x_min=x_min,
+            x_max=x_max,
+            y_min=y_min,
+            y_max=y_max,
+            W1=theta[:i].reshape(h, r),
+            b1=theta[i : i + h],
+            W2=theta[i + h : i + 2 * h],
+            b2=float(theta[i + 2 * h]),
+        )
         scores = []
         for v_c, t_c in checks:
             est = run_closed_loop(model, record.current_A, v_c, t_c, float(soc[0]))
-            scores.append(soc_metrics(soc, est) if np.all(np.isfinite(est))
-                          else {"mspe": math.inf, "mape": math.inf})
+            scores.append(
+                soc_metrics(soc, est)
+                if np.all(np.isfinite(est))
+                else {"mspe": math.inf, "mape": math.inf}
+            )
         fit = scores[0]
         score = float(np.mean([sc["mspe"] for sc in scores]))
         fits.append({"mspe": fit["mspe"], "mape": fit["mape"], "validation_mspe": score})
@@ -511,9 +645,14 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         if attempt + 1 >= starts and best[2]["train_record_closed_loop"]["mape"] <= cfg.accept_mape:
             break
         if attempt + 1 >= starts:
-            log.warning("layout%s: best closed-loop MAPE %.3g on the training record > %.3g "
-                        "after %s fits, trying another start", arch.layout,
-                        best[2]["train_record_closed_loop"]["mape"], cfg.accept_mape, attempt + 1)
+            log.warning(
+                "layout%s: best closed-loop MAPE %.3g on the training record > %.3g "
+                "after %s fits, trying another start",
+                arch.layout,
+                best[2]["train_record_closed_loop"]["mape"],
+                cfg.accept_mape,
+                attempt + 1,
+            )
     _, model, report = best
     report["attempts"] = len(fits)
     if len(fits) > 1:
@@ -525,13 +664,18 @@ def train_narx(arch: NarxArchitecture, time_s, record: Record,
         "config": {k: v for k, v in asdict(cfg).items() if k != "progress"},
         **report,
     }
-    log.info("trained layout%s in %.1f s: %s", arch.layout, report["seconds"],
-             report["train_record_closed_loop"])
+    log.info(
+        "trained layout%s in %.1f s: %s",
+        arch.layout,
+        report["seconds"],
+        report["train_record_closed_loop"],
+    )
     return model
 
 
-def run_closed_loop(model: NarxModel, current_A, voltage_V, temperature_C,
-                    initial_soc: float) -> np.ndarray:
+def run_closed_loop(
+    model: NarxModel, current_A, voltage_V, temperature_C, initial_soc: float
+) -> np.ndarray:
     """Closed-loop SOC over a whole record with the training code path (vectorised inputs).
 
     Equals the numpy runtime (:class:`nodes.estimator.narx.NarxEstimator`) to rounding.

@@ -25,16 +25,20 @@ __all__ = ["VALIDATION_PROFILES", "SENSOR_SEED", "write_validation_records", "ma
 
 SENSOR_SEED = 7
 VALIDATION_PROFILES: dict[str, Profile] = {
-    "val_cd": Profile("val_cd", 0.80, (Segment("us06", "cd"), Segment("udds", "cd"),
-                                       Segment("hwfet", "cd"))),
-    "val_cs": Profile("val_cs", 0.60, (Segment("hwfet", "cs", 0.60),
-                                       Segment("udds", "cs", 0.60))),
-    "val_cs45": Profile("val_cs45", 0.45, (Segment("udds", "cs", 0.45),
-                                           Segment("us06", "cs", 0.45),
-                                           Segment("hwfet", "cs", 0.45))),
-    "val_cs75": Profile("val_cs75", 0.75, (Segment("hwfet", "cs", 0.75),
-                                           Segment("us06", "cs", 0.75),
-                                           Segment("udds", "cs", 0.75))),
+    "val_cd": Profile(
+        "val_cd", 0.80, (Segment("us06", "cd"), Segment("udds", "cd"), Segment("hwfet", "cd"))
+    ),
+    "val_cs": Profile("val_cs", 0.60, (Segment("hwfet", "cs", 0.60), Segment("udds", "cs", 0.60))),
+    "val_cs45": Profile(
+        "val_cs45",
+        0.45,
+        (Segment("udds", "cs", 0.45), Segment("us06", "cs", 0.45), Segment("hwfet", "cs", 0.45)),
+    ),
+    "val_cs75": Profile(
+        "val_cs75",
+        0.75,
+        (Segment("hwfet", "cs", 0.75), Segment("us06", "cs", 0.75), Segment("udds", "cs", 0.75)),
+    ),
 }
 
 log = logging.getLogger(__name__)
@@ -58,21 +62,29 @@ def write_validation_records(out_dir: Path) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m training.validation",
-                                     description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog=__doc__.split("\n\n", 1)[1])
+    parser = argparse.ArgumentParser(
+        prog="python -m training.validation",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     parser.add_argument("--out", type=Path, required=True, help="folder of the records")
-    parser.add_argument("--model", action="append", default=[], metavar="SPEC",
-                        help="estimator to score (artifact path, layout1, layout2, coulomb, "
-                             "ekf); repeatable")
+    parser.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="estimator to score (artifact path, layout1, layout2, coulomb, ekf); repeatable",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     try:
         paths = write_validation_records(args.out)
-        scores = {spec: {name: evaluate(spec, load_csv(path))["mspe"] for name, path in paths.items()}
-                  for spec in args.model}
+        scores = {
+            spec: {name: evaluate(spec, load_csv(path))["mspe"] for name, path in paths.items()}
+            for spec in args.model
+        }
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -82,8 +94,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'model':24s}" + "".join(f"{n:>11s}" for n in paths) + "       mean")
         for spec, row in scores.items():
             vals = list(row.values())
-            print(f"{spec:24s}" + "".join(f"{v:11.2e}" for v in vals)
-                  + f"{sum(vals) / len(vals):11.2e}")
+            print(
+                f"{spec:24s}"
+                + "".join(f"{v:11.2e}" for v in vals)
+                + f"{sum(vals) / len(vals):11.2e}"
+            )
     return 0
 
 

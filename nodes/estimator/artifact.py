@@ -25,8 +25,16 @@ from pathlib import Path
 
 from nodes.estimator.narx import NarxArchitecture, NarxModel
 
-__all__ = ["ArtifactError", "FORMAT", "FORMAT_VERSION", "model_to_dict", "model_from_dict",
-           "save_model", "load_model", "checksum"]
+__all__ = [
+    "ArtifactError",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "model_to_dict",
+    "model_from_dict",
+    "save_model",
+    "load_model",
+    "checksum",
+]
 
 FORMAT = "soc-hil-narx"
 FORMAT_VERSION = 1
@@ -88,9 +96,14 @@ def model_from_dict(d: dict, source: str = "artifact") -> NarxModel:
         s, w = core["scaling"], core["weights"]
         model = NarxModel(
             arch=arch,
-            x_min=s["input_min"], x_max=s["input_max"],
-            y_min=s["output_min"], y_max=s["output_max"],
-            W1=w["W1"], b1=w["b1"], W2=w["W2"], b2=w["b2"],
+            x_min=s["input_min"],
+            x_max=s["input_max"],
+            y_min=s["output_min"],
+            y_max=s["output_max"],
+            W1=w["W1"],
+            b1=w["b1"],
+            W2=w["W2"],
+            b2=w["b2"],
             training=d.get("training", {}),
         )
     except KeyError as exc:

@@ -50,8 +50,9 @@ class EkfCellParams:
         """(OCV [V], R0 [Ω], R1 [Ω], τ1 [s]) at grids ``soc`` (m,) × ``temp_C`` (k,): (k, m)."""
         soc = np.asarray(soc, float)
         temps = np.asarray(self.temperatures_C, float)
-        rows = np.array([np.interp(soc, s, v) for s, v in zip(self.ocv_soc, self.ocv_V,
-                                                              strict=True)])
+        rows = np.array(
+            [np.interp(soc, s, v) for s, v in zip(self.ocv_soc, self.ocv_V, strict=True)]
+        )
         out_ocv, out_r = [], {"r0": [], "r1": [], "tau": []}
         inv = 1.0 / (temps + KELVIN)
         for t in np.asarray(temp_C, float):
@@ -67,9 +68,10 @@ class EkfCellParams:
                     out_r[key].append(math.exp(lr[edge] + ea * (x - inv[edge])))
             out_r["tau"].append(float(np.interp(t, temps, self.tau1_s)))
         shape = (len(out_ocv), soc.size)
-        return (np.asarray(out_ocv),
-                *(np.broadcast_to(np.asarray(out_r[k])[:, None], shape)
-                  for k in ("r0", "r1", "tau")))
+        return (
+            np.asarray(out_ocv),
+            *(np.broadcast_to(np.asarray(out_r[k])[:, None], shape) for k in ("r0", "r1", "tau")),
+        )
 
 
 def load_ekf_params(path=None) -> EkfCellParams:
@@ -98,20 +100,29 @@ def load_ekf_params(path=None) -> EkfCellParams:
             raise ValueError(f"EKF parameter file {src}: {key} needs {n} entries")
     for k, (s, v) in enumerate(zip(p.ocv_soc, p.ocv_V, strict=True)):
         if len(s) != len(v) or len(s) < 2 or np.any(np.diff(s) <= 0) or np.any(np.diff(v) <= 0):
-            raise ValueError(f"EKF parameter file {src}: ocv_soc/ocv_V[{k}] must be increasing "
-                             "pairs of equal length")
+            raise ValueError(
+                f"EKF parameter file {src}: ocv_soc/ocv_V[{k}] must be increasing "
+                "pairs of equal length"
+            )
     return p
 
 
 class _Grid:
     """Bilinear scalar look-up of the model sampled on a fine SOC × temperature grid."""
 
-    def __init__(self, params: EkfCellParams, soc_step: float = 0.005, t_min_C: float = -20.0,
-                 t_max_C: float = 60.0, t_step_C: float = 1.0) -> None:
+    def __init__(
+        self,
+        params: EkfCellParams,
+        soc_step: float = 0.005,
+        t_min_C: float = -20.0,
+        t_max_C: float = 60.0,
+        t_step_C: float = 1.0,
+    ) -> None:
         self.sg = np.round(np.arange(0.0, 1.0 + soc_step / 2, soc_step), 12)
         self.tg = np.arange(t_min_C, t_max_C + t_step_C / 2, t_step_C)
-        self.tabs = [np.asarray(tab, dtype=float).tolist()
-                     for tab in params.tables(self.sg, self.tg)]
+        self.tabs = [
+            np.asarray(tab, dtype=float).tolist() for tab in params.tables(self.sg, self.tg)
+        ]
         self.ds = soc_step
         self.t0, self.dt = float(self.tg[0]), t_step_C
         self.ns, self.nt = self.sg.size, self.tg.size
@@ -142,12 +153,19 @@ class EkfEstimator:
 
     name = "ekf"
 
-    def __init__(self, params: EkfCellParams | None = None, current_noise_A: float = 1.0,
-                 voltage_noise_V: float = 0.05, initial_soc_std: float = 0.1) -> None:
+    def __init__(
+        self,
+        params: EkfCellParams | None = None,
+        current_noise_A: float = 1.0,
+        voltage_noise_V: float = 0.05,
+        initial_soc_std: float = 0.1,
+    ) -> None:
         params = params or load_ekf_params()
-        for key, val in (("current_noise_A", current_noise_A),
-                         ("voltage_noise_V", voltage_noise_V),
-                         ("initial_soc_std", initial_soc_std)):
+        for key, val in (
+            ("current_noise_A", current_noise_A),
+            ("voltage_noise_V", voltage_noise_V),
+            ("initial_soc_std", initial_soc_std),
+        ):
             if not (math.isfinite(val) and val > 0):
                 raise ValueError(f"{key} must be a positive number, got {val!r}")
         self.params = params

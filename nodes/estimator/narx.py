@@ -61,8 +61,10 @@ class NarxArchitecture:
             raise ValueError(f"inputs must be a non-empty subset of {SERIES}, got {self.inputs!r}")
         uses_avg = any(s.endswith("_avg_A") or s.endswith("_avg_V") for s in self.inputs)
         if uses_avg and self.average_window < 1:
-            raise ValueError(f"average_window must be ≥ 1 with moving-average inputs, "
-                             f"got {self.average_window!r}")
+            raise ValueError(
+                f"average_window must be ≥ 1 with moving-average inputs, "
+                f"got {self.average_window!r}"
+            )
         if not self.input_delays or any(d < 0 for d in self.input_delays):
             raise ValueError(f"input_delays must be non-negative, got {self.input_delays!r}")
         if not self.output_delays or any(d < 1 for d in self.output_delays):
@@ -70,8 +72,9 @@ class NarxArchitecture:
         if len(set(self.input_delays)) != len(self.input_delays) or len(
             set(self.output_delays)
         ) != len(self.output_delays):
-            raise ValueError(f"delays must be distinct, got {self.input_delays!r} / "
-                             f"{self.output_delays!r}")
+            raise ValueError(
+                f"delays must be distinct, got {self.input_delays!r} / {self.output_delays!r}"
+            )
         if self.hidden < 1:
             raise ValueError(f"hidden must be ≥ 1, got {self.hidden!r}")
         if not (math.isfinite(self.sample_period_s) and self.sample_period_s > 0):
@@ -240,8 +243,11 @@ class NarxModel:
         self.W2 = np.asarray(self.W2, dtype=np.float64).reshape(-1)
         self.y_min, self.y_max, self.b2 = float(self.y_min), float(self.y_max), float(self.b2)
         expect = {
-            "x_min": (len(a.inputs),), "x_max": (len(a.inputs),),
-            "W1": (a.hidden, a.n_regressors), "b1": (a.hidden,), "W2": (a.hidden,),
+            "x_min": (len(a.inputs),),
+            "x_max": (len(a.inputs),),
+            "W1": (a.hidden, a.n_regressors),
+            "b1": (a.hidden,),
+            "W2": (a.hidden,),
         }
         for key, shape in expect.items():
             got = getattr(self, key).shape
@@ -268,8 +274,9 @@ class NarxModel:
         return np.tanh(z @ self.W1.T + self.b1) @ self.W2 + self.b2
 
 
-def loop_diagnostics(model: NarxModel, current_A, voltage_V, temperature_C, soc,
-                     sample_period_s: float) -> dict:
+def loop_diagnostics(
+    model: NarxModel, current_A, voltage_V, temperature_C, soc, sample_period_s: float
+) -> dict:
     """The closed loop linearised along the reference path (series of shape (n,)).
 
     Fed back the reference, the network's one-step output is
@@ -290,8 +297,10 @@ def loop_diagnostics(model: NarxModel, current_A, voltage_V, temperature_C, soc,
     pull = 1.0 - ((1.0 - h * h) * model.W2) @ model.W1[:, -n_fb:].sum(axis=1)
     resid = (h @ model.W2 + model.b2 - ys[depth:]) * (model.y_max - model.y_min) / 2.0
     tau = sample_period_s / np.median(pull)
-    return {"loop_time_constant_s": float(tau) if tau > 0 else math.inf,
-            "loop_settling_offset": float(np.sum(resid) / np.sum(pull))}
+    return {
+        "loop_time_constant_s": float(tau) if tau > 0 else math.inf,
+        "loop_settling_offset": float(np.sum(resid) / np.sum(pull)),
+    }
 
 
 class NarxEstimator:

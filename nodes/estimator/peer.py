@@ -55,8 +55,13 @@ class RigState:
 class EstimatorService:
     """Pure message handling of the estimator peer: bytes in, bytes out (no sockets)."""
 
-    def __init__(self, model_spec: str, initial_soc_override: float | None = None, *,
-                 make: Callable[[str], Estimator] = make_estimator) -> None:
+    def __init__(
+        self,
+        model_spec: str,
+        initial_soc_override: float | None = None,
+        *,
+        make: Callable[[str], Estimator] = make_estimator,
+    ) -> None:
         """``make`` builds one rig's estimator from ``model_spec`` (tests inject wrappers)."""
         self._model_spec = model_spec
         self._make = make
@@ -88,13 +93,17 @@ class EstimatorService:
                 state.estimator.reset(check_initial_soc(soc0))
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
                 state.last_seq = state.last_time_s = state.last_reply = None
-                log.info("rig %s: run %s started (%s, initial SOC %.4f)", rig, msg.run_id,
-                         msg.dataset, soc0)
+                log.info(
+                    "rig %s: run %s started (%s, initial SOC %.4f)",
+                    rig,
+                    msg.run_id,
+                    msg.dataset,
+                    soc0,
+                )
             elif msg.event == "end" and msg.run_id == state.run_id:
                 state.run_id = None
                 self.runs_ended += 1
-                log.info("rig %s: run %s ended after %d estimates", rig, msg.run_id,
-                         state.answered)
+                log.info("rig %s: run %s ended after %d estimates", rig, msg.run_id, state.answered)
 
     def on_measurement(self, rig: str, payload: bytes) -> bytes | None:
         """The encoded estimate answering `payload`, or None when there is nothing to answer."""
@@ -111,8 +120,11 @@ class EstimatorService:
                 if msg.seq < state.last_seq:
                     state.stale += 1
                     return None
-            dt_s = (state.sample_period_s if state.last_time_s is None
-                    else msg.time_s - state.last_time_s)
+            dt_s = (
+                state.sample_period_s
+                if state.last_time_s is None
+                else msg.time_s - state.last_time_s
+            )
             t0 = time.perf_counter_ns()
             soc = state.estimator.step(msg.current_A, msg.voltage_V, msg.temperature_C, dt_s)
             compute_us = (time.perf_counter_ns() - t0) / 1000.0
@@ -122,29 +134,52 @@ class EstimatorService:
             if not lo <= soc <= hi:  # a diverged estimate must still reach the evaluator
                 state.clipped += 1
                 soc = min(max(soc, lo), hi)
-            reply = encode(Estimate(seq=msg.seq, time_s=msg.time_s, soc=soc,
-                                    model=state.estimator.model_id, compute_us=compute_us))
+            reply = encode(
+                Estimate(
+                    seq=msg.seq,
+                    time_s=msg.time_s,
+                    soc=soc,
+                    model=state.estimator.model_id,
+                    compute_us=compute_us,
+                )
+            )
             state.last_seq, state.last_time_s, state.last_reply = msg.seq, msg.time_s, reply
             state.answered += 1
             return reply
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default="layout2",
-                        help="layout1 | layout2 (shipped) | coulomb | ekf | PATH of an artifact "
-                        "(default: layout2)")
-    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
-                        help="start every run from SOC X (0..1) instead of the run's announced "
-                        "stored SOC")
-    parser.add_argument("--runs", type=int_at_least(0), default=0, metavar="N",
-                        help="exit after N runs have ended (default 0: run until Ctrl-C/SIGTERM)")
+    parser.add_argument(
+        "--model",
+        default="layout2",
+        help="layout1 | layout2 (shipped) | coulomb | ekf | PATH of an artifact (default: layout2)",
+    )
+    parser.add_argument(
+        "--initial-soc",
+        type=fraction,
+        default=None,
+        metavar="X",
+        help="start every run from SOC X (0..1) instead of the run's announced stored SOC",
+    )
+    parser.add_argument(
+        "--runs",
+        type=int_at_least(0),
+        default=0,
+        metavar="N",
+        help="exit after N runs have ended (default 0: run until Ctrl-C/SIGTERM)",
+    )
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
     add_transport_args(parser)
 
 
-def serve(transport: Transport, service: EstimatorService, stop: StopFlag, runs: int = 0,
-          ready_file: str | None = None) -> None:
+def serve(
+    transport: Transport,
+    service: EstimatorService,
+    stop: StopFlag,
+    runs: int = 0,
+    ready_file: str | None = None,
+) -> None:
     """Subscribe and answer until `stop` is set (or `runs` runs have ended)."""
     rig = transport.rig
     estimates = transport.publisher("estimate")
@@ -176,9 +211,17 @@ def run(args: argparse.Namespace) -> int:
     with CpuLatencyQos(args.low_latency), open_transport(args, role="estimator") as transport:
         log.info("estimator %s on rig %s over %s", service.model_id, transport.rig, transport.name)
         serve(transport, service, stop, args.runs, args.ready_file)
-        stats = {rig: {"answered": s.answered, "resent": s.resent, "stale": s.stale,
-                       "before_start": s.before_start, "clipped": s.clipped}
-                 for rig, s in service.rigs.items()}
-        log.info("estimator done: %s transport %s", json.dumps(stats),
-                 json.dumps(transport.stats()))
+        stats = {
+            rig: {
+                "answered": s.answered,
+                "resent": s.resent,
+                "stale": s.stale,
+                "before_start": s.before_start,
+                "clipped": s.clipped,
+            }
+            for rig, s in service.rigs.items()
+        }
+        log.info(
+            "estimator done: %s transport %s", json.dumps(stats), json.dumps(transport.stats())
+        )
     return 0

@@ -21,17 +21,38 @@ from nodes.errors import UserError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, metavar="SPEC",
-                        help="model artifact path, or coulomb | ekf | layout1 | layout2")
-    parser.add_argument("--data", type=existing_file, required=True, metavar="CSV",
-                        help="dataset CSV (soc-hil datasets)")
-    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
-                        help="initial SOC (fraction) the estimator starts from "
-                             "(default: the first reference SOC)")
-    parser.add_argument("--tolerance", type=positive_float, default=0.02, metavar="X",
-                        help="error band [fraction] of the recovery time (default 0.02)")
-    parser.add_argument("--json", action="store_true",
-                        help="print one JSON object (keys mspe, mape, rmse, mae, samples, …)")
+    parser.add_argument(
+        "--model",
+        required=True,
+        metavar="SPEC",
+        help="model artifact path, or coulomb | ekf | layout1 | layout2",
+    )
+    parser.add_argument(
+        "--data",
+        type=existing_file,
+        required=True,
+        metavar="CSV",
+        help="dataset CSV (soc-hil datasets)",
+    )
+    parser.add_argument(
+        "--initial-soc",
+        type=fraction,
+        default=None,
+        metavar="X",
+        help="initial SOC (fraction) the estimator starts from (default: the first reference SOC)",
+    )
+    parser.add_argument(
+        "--tolerance",
+        type=positive_float,
+        default=0.02,
+        metavar="X",
+        help="error band [fraction] of the recovery time (default 0.02)",
+    )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (keys mspe, mape, rmse, mae, samples, …)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,15 +73,21 @@ def run(args: argparse.Namespace) -> int:
         return 0
     rec = res["recovery_s"]
     print(f"model     {res['model']} ({res['model_id']})")
-    print(f"data      {res['data']} ({res['samples']} samples), initial SOC "
-          f"{res['initial_soc']:.4f} (error {res['initial_error']:+.4f})")
+    print(
+        f"data      {res['data']} ({res['samples']} samples), initial SOC "
+        f"{res['initial_soc']:.4f} (error {res['initial_error']:+.4f})"
+    )
     print(f"MSPE      {res['mspe']:.3e}")
     print(f"MAPE      {100 * res['mape']:.3f} %  (max |error|)")
     print(f"RMSE      {100 * res['rmse']:.3f} %")
     print(f"MAE       {100 * res['mae']:.3f} %")
-    print(f"recovery  {'never' if rec is None else f'{rec:.1f} s'} "
-          f"(|error| ≤ {100 * res['tolerance']:g} % for good)")
+    print(
+        f"recovery  {'never' if rec is None else f'{rec:.1f} s'} "
+        f"(|error| ≤ {100 * res['tolerance']:g} % for good)"
+    )
     if "loop_time_constant_s" in res:
-        print(f"loop      time constant {res['loop_time_constant_s']:.0f} s, settles at "
-              f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)")
+        print(
+            f"loop      time constant {res['loop_time_constant_s']:.0f} s, settles at "
+            f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)"
+        )
     return 0

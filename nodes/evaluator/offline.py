@@ -26,8 +26,9 @@ def estimate_series(spec: str, ds: Dataset, initial_soc: float | None = None):
     return est, soc
 
 
-def evaluate(spec: str, ds: Dataset, initial_soc: float | None = None,
-             tolerance: float = 0.02) -> dict:
+def evaluate(
+    spec: str, ds: Dataset, initial_soc: float | None = None, tolerance: float = 0.02
+) -> dict:
     """Metrics of estimator ``spec`` over ``ds``, started from ``initial_soc`` (default: the
     first reference SOC). Keys: mspe, mape, rmse, mae, samples, model, model_id, data,
     initial_soc, initial_error, recovery_s (None: never), tolerance; loop_* for a NARX."""
@@ -37,18 +38,21 @@ def evaluate(spec: str, ds: Dataset, initial_soc: float | None = None,
     est, soc_est = estimate_series(spec, ds, soc0)
     out = soc_metrics(ds.soc, soc_est)
     rec = recovery_time_s(ds.time_s, ds.soc, soc_est, tolerance)
-    out.update({
-        "model": est.name,
-        "model_id": est.model_id,
-        "data": ds.name,
-        "initial_soc": soc0,
-        "initial_error": soc0 - float(ds.soc[0]),
-        "recovery_s": rec if math.isfinite(rec) else None,
-        "tolerance": tolerance,
-    })
+    out.update(
+        {
+            "model": est.name,
+            "model_id": est.model_id,
+            "data": ds.name,
+            "initial_soc": soc0,
+            "initial_error": soc0 - float(ds.soc[0]),
+            "recovery_s": rec if math.isfinite(rec) else None,
+            "tolerance": tolerance,
+        }
+    )
     if isinstance(est, NarxEstimator):
-        out.update(loop_diagnostics(est.model, ds.current_A, ds.voltage_V, ds.temperature_C,
-                                    ds.soc, ds.sample_period_s))
+        out.update(
+            loop_diagnostics(
+                est.model, ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.sample_period_s
+            )
+        )
     return out
-
-

@@ -99,8 +99,18 @@ class RunState:
     recorder: object | None = None
 
     def __post_init__(self) -> None:
-        for name in ("ref_soc", "ref_current_true_A", "ref_arrival_s", "time_s", "current_A",
-                     "voltage_V", "temperature_C", "est_soc", "est_arrival_s", "compute_us"):
+        for name in (
+            "ref_soc",
+            "ref_current_true_A",
+            "ref_arrival_s",
+            "time_s",
+            "current_A",
+            "voltage_V",
+            "temperature_C",
+            "est_soc",
+            "est_arrival_s",
+            "compute_us",
+        ):
             self.arrays[name] = np.full(self.samples, np.nan)
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -118,8 +128,9 @@ class Collector:
     """
 
     def __init__(self) -> None:
-        self._decoders = {cls: Decoder(cls) for cls in (Reference, Measurement, Estimate,
-                                                        RunControl)}
+        self._decoders = {
+            cls: Decoder(cls) for cls in (Reference, Measurement, Estimate, RunControl)
+        }
         self._lock = threading.Lock()
         self.current: RunState | None = None
         self.finished: list[RunState] = []
@@ -136,8 +147,14 @@ class Collector:
                 if cur is not None:
                     cur.ended_s = cur.ended_s or now_s
                     self.finished.append(cur)
-                self.current = RunState(msg.run_id, msg.dataset, msg.samples,
-                                        msg.sample_period_s, msg.initial_soc, now_s)
+                self.current = RunState(
+                    msg.run_id,
+                    msg.dataset,
+                    msg.samples,
+                    msg.sample_period_s,
+                    msg.initial_soc,
+                    now_s,
+                )
                 log.info("run %s started: %s, %d samples", msg.run_id, msg.dataset, msg.samples)
                 early, self._early = self._early, collections.deque(maxlen=EARLY_MAX)
                 for apply, m, t in early:
@@ -151,8 +168,9 @@ class Collector:
     def _route(self, apply, filled: str, msg, now_s: float) -> None:
         """Apply ``msg`` to the current run, or hold it for the next (see the class doc)."""
         st = self.current
-        if st is None or (st.ended_s is not None and msg.seq < st.samples
-                          and not math.isnan(st[filled][msg.seq])):
+        if st is None or (
+            st.ended_s is not None and msg.seq < st.samples and not math.isnan(st[filled][msg.seq])
+        ):
             if len(self._early) == self._early.maxlen:
                 self.orphans += 1
             self._early.append((apply, msg, now_s))
@@ -205,9 +223,15 @@ class Collector:
         """Runs that are complete: ended and every estimate in (or the grace time passed)."""
         with self._lock:
             cur = self.current
-            if cur is not None and (stopping or (cur.ended_s is not None and (
-                    np.isfinite(cur["est_arrival_s"]).all()
-                    or now_s - cur.ended_s > END_GRACE_S))):
+            if cur is not None and (
+                stopping
+                or (
+                    cur.ended_s is not None
+                    and (
+                        np.isfinite(cur["est_arrival_s"]).all() or now_s - cur.ended_s > END_GRACE_S
+                    )
+                )
+            ):
                 self.finished.append(cur)
                 self.current = None
             done, self.finished = self.finished, []
@@ -216,7 +240,7 @@ class Collector:
     def recordable(self, st: RunState, now_s: float) -> slice:
         """The samples of `st` to record now: references older than the lag."""
         with self._lock:
-            arrival = st["ref_arrival_s"][st.recorded:]
+            arrival = st["ref_arrival_s"][st.recorded :]
             fresh = ~(arrival <= now_s - RECORD_LAG_S)  # NaN (not arrived) counts as fresh
             upto = st.recorded + (int(np.argmax(fresh)) if fresh.any() else arrival.size)
             return slice(st.recorded, upto)
@@ -232,8 +256,9 @@ def latency_of(est_arrival_s: np.ndarray, ref_arrival_s: np.ndarray) -> np.ndarr
         return np.maximum((est_arrival_s - ref_arrival_s) * 1e3, 0.0)
 
 
-def score_run(st: RunState, resolver: ModelResolver,
-              transport: str) -> tuple[list[SummaryRow], np.ndarray | None]:
+def score_run(
+    st: RunState, resolver: ModelResolver, transport: str
+) -> tuple[list[SummaryRow], np.ndarray | None]:
     """The summary rows ("sim" and "hil") of a finished run, and the simulated SOC per seq."""
     layout = resolver.name(st.model_id) if st.model_id else "unknown"
     have_ref = np.isfinite(st["ref_soc"])
@@ -247,26 +272,46 @@ def score_run(st: RunState, resolver: ModelResolver,
     if spec is not None and have_meas.sum() >= 2:
         idx = np.flatnonzero(have_meas)
         sim = np.full(st.samples, np.nan)
-        sim[idx] = run_offline(make_estimator(spec), st["current_A"][idx], st["voltage_V"][idx],
-                               st["temperature_C"][idx], st["time_s"][idx], st.initial_soc)
+        sim[idx] = run_offline(
+            make_estimator(spec),
+            st["current_A"][idx],
+            st["voltage_V"][idx],
+            st["temperature_C"][idx],
+            st["time_s"][idx],
+            st.initial_soc,
+        )
         ok = have_ref & np.isfinite(sim)
-        rows.append(SummaryRow(layout, st.dataset, "sim", received=int(ok.sum()), lost=0,
-                               duplicates=0, late=0).with_metrics(
-                                   soc_metrics(st["ref_soc"][ok], sim[ok])))
+        rows.append(
+            SummaryRow(
+                layout, st.dataset, "sim", received=int(ok.sum()), lost=0, duplicates=0, late=0
+            ).with_metrics(soc_metrics(st["ref_soc"][ok], sim[ok]))
+        )
     elif st.model_id:
-        log.warning("run %s: model %s is not known here: no simulation (pass --model)",
-                    st.run_id, st.model_id)
+        log.warning(
+            "run %s: model %s is not known here: no simulation (pass --model)",
+            st.run_id,
+            st.model_id,
+        )
     identical = None
     if sim is not None and received:
         both = np.isfinite(st["est_soc"])
-        identical = bool(received == st.samples and np.array_equal(st["est_soc"][both],
-                                                                   sim[both]))
-    hil = SummaryRow(layout, st.dataset, "hil", transport=transport, samples=0,
-                     received=received, lost=st.samples - received, duplicates=st.duplicates,
-                     late=int((latency_ms > st.sample_period_s * 1e3).sum()),
-                     latency_ms=percentiles(latency_ms), identical_to_sim=identical,
-                     run_id=st.run_id, model=st.model_id,
-                     compute_us_p50=percentiles(st["compute_us"])["p50"])
+        identical = bool(received == st.samples and np.array_equal(st["est_soc"][both], sim[both]))
+    hil = SummaryRow(
+        layout,
+        st.dataset,
+        "hil",
+        transport=transport,
+        samples=0,
+        received=received,
+        lost=st.samples - received,
+        duplicates=st.duplicates,
+        late=int((latency_ms > st.sample_period_s * 1e3).sum()),
+        latency_ms=percentiles(latency_ms),
+        identical_to_sim=identical,
+        run_id=st.run_id,
+        model=st.model_id,
+        compute_us_p50=percentiles(st["compute_us"])["p50"],
+    )
     if have_est.any():
         hil = hil.with_metrics(soc_metrics(st["ref_soc"][have_est], st["est_soc"][have_est]))
     rows.append(hil)
@@ -276,8 +321,15 @@ def score_run(st: RunState, resolver: ModelResolver,
 class Evaluator:
     """The evaluator's main loop: records live, scores finished runs, writes summary.json."""
 
-    def __init__(self, out_dir: Path, resolver: ModelResolver, transport_name: str, *,
-                 record: bool = True, rerun_connect: str | None = None) -> None:
+    def __init__(
+        self,
+        out_dir: Path,
+        resolver: ModelResolver,
+        transport_name: str,
+        *,
+        record: bool = True,
+        rerun_connect: str | None = None,
+    ) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.collector = Collector()
@@ -301,24 +353,31 @@ class Evaluator:
             from nodes.evaluator.recorder import RunRecorder, rrd_path
 
             layout = self.resolver.name(st.model_id)
-            st.recorder = RunRecorder(rrd_path(self.out_dir, layout, st.dataset), layout=layout,
-                                      dataset=st.dataset, connect_url=self.rerun_connect)
+            st.recorder = RunRecorder(
+                rrd_path(self.out_dir, layout, st.dataset),
+                layout=layout,
+                dataset=st.dataset,
+                connect_url=self.rerun_connect,
+            )
         return st.recorder
 
     def record_pending(self, st: RunState, now_s: float, everything: bool = False) -> None:
-        sl = slice(st.recorded, st.samples) if everything else self.collector.recordable(st,
-                                                                                           now_s)
+        sl = slice(st.recorded, st.samples) if everything else self.collector.recordable(st, now_s)
         if sl.stop <= sl.start or self._recorder(st) is None:
             return
         seq = np.arange(sl.start, sl.stop)
         have = np.isfinite(st["ref_soc"][sl]) & np.isfinite(st["time_s"][sl])
         latency_ms = latency_of(st["est_arrival_s"][sl], st["ref_arrival_s"][sl])
-        st.recorder.log_batch(seq=seq[have], time_s=st["time_s"][sl][have],
-                              soc_ref=st["ref_soc"][sl][have],
-                              current_A=st["current_A"][sl][have],
-                              voltage_V=st["voltage_V"][sl][have],
-                              temperature_C=st["temperature_C"][sl][have],
-                              soc_hil=st["est_soc"][sl][have], latency_ms=latency_ms[have])
+        st.recorder.log_batch(
+            seq=seq[have],
+            time_s=st["time_s"][sl][have],
+            soc_ref=st["ref_soc"][sl][have],
+            current_A=st["current_A"][sl][have],
+            voltage_V=st["voltage_V"][sl][have],
+            temperature_C=st["temperature_C"][sl][have],
+            soc_hil=st["est_soc"][sl][have],
+            latency_ms=latency_ms[have],
+        )
         st.recorded = sl.stop
 
     def finish(self, st: RunState) -> None:
@@ -327,15 +386,23 @@ class Evaluator:
         if st.recorder is not None:
             if sim is not None:
                 ok = np.isfinite(sim) & np.isfinite(st["time_s"])
-                st.recorder.log_sim(seq=np.flatnonzero(ok), time_s=st["time_s"][ok],
-                                    soc_sim=sim[ok])
+                st.recorder.log_sim(
+                    seq=np.flatnonzero(ok), time_s=st["time_s"][ok], soc_sim=sim[ok]
+                )
             st.recorder.close()
         self.runs.extend(rows)
         self.runs_done += 1
         self.write_summary()
         hil = rows[-1]
-        log.info("run %s scored: %s %s mape=%s received=%d lost=%d", st.run_id, hil.layout,
-                 hil.dataset, hil.mape, hil.received, hil.lost)
+        log.info(
+            "run %s scored: %s %s mape=%s received=%d lost=%d",
+            st.run_id,
+            hil.layout,
+            hil.dataset,
+            hil.mape,
+            hil.received,
+            hil.lost,
+        )
 
     def write_summary(self) -> Path:
         return write_summary(self.out_dir, self.runs, self.info)
@@ -350,42 +417,68 @@ class Evaluator:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default=None, metavar="DIR",
-                        help="run folder for summary.json and recordings "
-                        "(default: ./recordings/<date-time>)")
-    parser.add_argument("--runs", type=int_at_least(0), default=1, metavar="N",
-                        help="exit after N runs have ended (default 1; 0: until Ctrl-C/SIGTERM)")
-    parser.add_argument("--model", action="append", default=None, metavar="SPEC",
-                        help="estimator to rerun offline for runs that use it (repeatable; "
-                        "default: the shipped layouts, coulomb and ekf)")
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="run folder for summary.json and recordings (default: ./recordings/<date-time>)",
+    )
+    parser.add_argument(
+        "--runs",
+        type=int_at_least(0),
+        default=1,
+        metavar="N",
+        help="exit after N runs have ended (default 1; 0: until Ctrl-C/SIGTERM)",
+    )
+    parser.add_argument(
+        "--model",
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="estimator to rerun offline for runs that use it (repeatable; "
+        "default: the shipped layouts, coulomb and ekf)",
+    )
     parser.add_argument("--no-record", action="store_true", help="no rerun recordings")
-    parser.add_argument("--rerun-connect", default=None, metavar="URL",
-                        help="also stream the recordings live to a rerun viewer, e.g. "
-                        "rerun+http://127.0.0.1:9876/proxy (start one with `rerun`)")
+    parser.add_argument(
+        "--rerun-connect",
+        default=None,
+        metavar="URL",
+        help="also stream the recordings live to a rerun viewer, e.g. "
+        "rerun+http://127.0.0.1:9876/proxy (start one with `rerun`)",
+    )
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
     add_transport_args(parser)
 
 
-def serve(transport: Transport, ev: Evaluator, stop: StopFlag, runs: int = 0,
-          ready_file: str | None = None) -> None:
+def serve(
+    transport: Transport,
+    ev: Evaluator,
+    stop: StopFlag,
+    runs: int = 0,
+    ready_file: str | None = None,
+) -> None:
     """Subscribe, record and score until `stop` is set or `runs` runs are scored; then finish
     every open run and write the summary."""
     c = ev.collector
     # Estimates first: once the plant sees the reference subscription (what it waits for), the
     # estimate subscription has already been announced to the estimator too.
-    for stream, handler in (("estimate", c.on_estimate), ("measurement", c.on_measurement),
-                            ("reference", c.on_reference), ("run", c.on_run)):
+    for stream, handler in (
+        ("estimate", c.on_estimate),
+        ("measurement", c.on_measurement),
+        ("reference", c.on_reference),
+        ("run", c.on_run),
+    ):
         transport.subscribe(stream, lambda p, h=handler: h(p, time.monotonic()))
     transport.declare_alive("evaluator")
     write_ready_file(ready_file)
-    log.info("evaluator on rig %s over %s, writing %s", transport.rig, transport.name,
-             ev.out_dir)
+    log.info("evaluator on rig %s over %s, writing %s", transport.rig, transport.name, ev.out_dir)
     try:
         while not (runs and ev.runs_done >= runs):
             if stop.wait(0.2):
-                log.warning("%s: finishing the recordings and the summary",
-                            stop.signal_name or "stop")
+                log.warning(
+                    "%s: finishing the recordings and the summary", stop.signal_name or "stop"
+                )
                 break
             ev.poll()
     finally:
@@ -395,15 +488,23 @@ def serve(transport: Transport, ev: Evaluator, stop: StopFlag, runs: int = 0,
 
 def run(args: argparse.Namespace) -> int:
     try:
-        resolver = (ModelResolver(args.model) if args.model
-                    else ModelResolver(list(ESTIMATOR_SPECS), skip_missing=True))
+        resolver = (
+            ModelResolver(args.model)
+            if args.model
+            else ModelResolver(list(ESTIMATOR_SPECS), skip_missing=True)
+        )
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model: {exc}") from None
     out_dir = Path(args.out) if args.out else paths.new_run_dir()
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="evaluator") as transport:
-        ev = Evaluator(out_dir, resolver, transport.name, record=not args.no_record,
-                       rerun_connect=args.rerun_connect)
+        ev = Evaluator(
+            out_dir,
+            resolver,
+            transport.name,
+            record=not args.no_record,
+            rerun_connect=args.rerun_connect,
+        )
         serve(transport, ev, stop, args.runs, args.ready_file)
     print(out_dir)
     return 0

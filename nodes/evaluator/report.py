@@ -164,8 +164,9 @@ def _draw_figures(rep: ReportInput) -> None:
 
     draw = have_matplotlib()
     if not draw:
-        rep.figures_note = ("Figures need matplotlib: `pip install 'soc-hil[report]'`, then "
-                            "`soc-hil report RUN`.")
+        rep.figures_note = (
+            "Figures need matplotlib: `pip install 'soc-hil[report]'`, then `soc-hil report RUN`."
+        )
     for key in sorted(rep.recordings):
         path, props = rep.recordings[key]
         try:
@@ -181,8 +182,11 @@ def _draw_figures(rep: ReportInput) -> None:
             stem = f"{key[0]}_{key[1]}"
             soc_png = figures.soc_figure(series, rep.run_dir / f"fig_soc_{stem}.png", title=title)
             sig_png = figures.signals_figure(
-                series, rep.run_dir / f"fig_signals_{stem}.png", title=title,
-                ma_window=int(props.get("ma_window", DEFAULT_MA_WINDOW)))
+                series,
+                rep.run_dir / f"fig_signals_{stem}.png",
+                title=title,
+                ma_window=int(props.get("ma_window", DEFAULT_MA_WINDOW)),
+            )
             rep.figs[key] = [
                 (f"SOC and absolute error, {title}", soc_png.name),
                 (f"current and voltage with moving averages, {title}", sig_png.name),
@@ -221,16 +225,25 @@ def write_report(run_dir: Path) -> Path:
 def render(rep: ReportInput) -> str:
     """report.md as text, section by section."""
     lines: list[str] = [f"# soc-hil run `{rep.info.get('run') or rep.run_dir.name}`", ""]
-    for section in (_run_section, _table5_section, _accuracy_section, _link_section,
-                    _plant_section, _models_section, _figures_section, _recordings_section):
+    for section in (
+        _run_section,
+        _table5_section,
+        _accuracy_section,
+        _link_section,
+        _plant_section,
+        _models_section,
+        _figures_section,
+        _recordings_section,
+    ):
         lines += section(rep)
     return "\n".join(lines)
 
 
 def _run_section(rep: ReportInput) -> list[str]:
     info = rep.info
-    transports = sorted({r.transport for g in rep.grouped.values() for r in g.values()
-                         if r.transport})
+    transports = sorted(
+        {r.transport for g in rep.grouped.values() for r in g.values() if r.transport}
+    )
     if info.get("transport") and not transports:
         transports = [str(info["transport"])]
     rows = [
@@ -239,12 +252,17 @@ def _run_section(rep: ReportInput) -> list[str]:
         ["pacing", str(info.get("pace") or "n/a")],
     ]
     shown = ("run", "git_commit", "pace", "models", "transport", "plant", "datasets")
-    rows += [[str(k), str(v)] for k, v in info.items()
-             if k not in shown and not isinstance(v, dict | list)]
+    rows += [
+        [str(k), str(v)]
+        for k, v in info.items()
+        if k not in shown and not isinstance(v, dict | list)
+    ]
     datasets = info.get("datasets")
     if isinstance(datasets, dict):
-        rows += [[f"dataset {_label_dataset(norm_dataset(name))}", f"`{where}`"]
-                 for name, where in datasets.items()]
+        rows += [
+            [f"dataset {_label_dataset(norm_dataset(name))}", f"`{where}`"]
+            for name, where in datasets.items()
+        ]
     return [_table(["run", "value"], rows), ""]
 
 
@@ -255,19 +273,38 @@ def _table5_section(rep: ReportInput) -> list[str]:
         hil = rep.grouped.get(key, {}).get("hil")
         paper = PAPER_TABLE5.get(key, {})
         ident = hil.identical_to_sim if hil else None
-        rows.append([
-            _label_layout(key[0]), _label_dataset(key[1]),
-            fmt_mspe(sim and sim.mspe), fmt_mspe(hil and hil.mspe), fmt_mspe(paper.get("mspe")),
-            fmt_pct(sim and sim.mape), fmt_pct(hil and hil.mape), fmt_pct(paper.get("mape")),
-            "n/a" if ident is None else ("yes" if ident else "no"),
-        ])
-    header = ["layout", "dataset", "MSPE sim", "MSPE HIL", "MSPE paper", "MAPE sim", "MAPE HIL",
-              "MAPE paper", "HIL = sim bit for bit"]
+        rows.append(
+            [
+                _label_layout(key[0]),
+                _label_dataset(key[1]),
+                fmt_mspe(sim and sim.mspe),
+                fmt_mspe(hil and hil.mspe),
+                fmt_mspe(paper.get("mspe")),
+                fmt_pct(sim and sim.mape),
+                fmt_pct(hil and hil.mape),
+                fmt_pct(paper.get("mape")),
+                "n/a" if ident is None else ("yes" if ident else "no"),
+            ]
+        )
+    header = [
+        "layout",
+        "dataset",
+        "MSPE sim",
+        "MSPE HIL",
+        "MSPE paper",
+        "MAPE sim",
+        "MAPE HIL",
+        "MAPE paper",
+        "HIL = sim bit for bit",
+    ]
     out = [
-        "## Table 5: simulation vs HIL", "",
-        _table(header, rows, "llrrrrrrc"), "",
+        "## Table 5: simulation vs HIL",
+        "",
+        _table(header, rows, "llrrrrrrc"),
+        "",
         "MSPE = mean squared SOC error (SOC as a fraction, paper eq. 8); MAPE = maximum absolute "
-        "SOC error (paper eq. 9). Paper values: its Table 5; n/a where not available.", "",
+        "SOC error (paper eq. 9). Paper values: its Table 5; n/a where not available.",
+        "",
     ]
     if any(r.from_recording for g in rep.grouped.values() for r in g.values()):
         out += ["Entries missing from summary.json were computed from the recordings.", ""]
@@ -280,9 +317,16 @@ def _accuracy_section(rep: ReportInput) -> list[str]:
         for mode in ("sim", "hil"):
             e = rep.grouped.get(key, {}).get(mode)
             if e:
-                rows.append([_label_layout(key[0]), _label_dataset(key[1]),
-                             mode.upper() if mode == "hil" else mode, fmt_pct(e.rmse, 3),
-                             fmt_pct(e.mae, 3), fmt_int(e.samples)])
+                rows.append(
+                    [
+                        _label_layout(key[0]),
+                        _label_dataset(key[1]),
+                        mode.upper() if mode == "hil" else mode,
+                        fmt_pct(e.rmse, 3),
+                        fmt_pct(e.mae, 3),
+                        fmt_int(e.samples),
+                    ]
+                )
     header = ["layout", "dataset", "mode", "RMSE", "MAE", "samples"]
     return ["### Other accuracy figures", "", _table(header, rows, "lllrrr"), ""]
 
@@ -294,21 +338,45 @@ def _link_section(rep: ReportInput) -> list[str]:
         if not e:
             continue
         lat = e.latency_ms
-        rows.append([
-            _label_layout(key[0]), _label_dataset(key[1]), str(e.transport or "n/a"),
-            fmt_int(e.samples), fmt_int(e.received), fmt_int(e.lost), fmt_int(e.duplicates),
-            fmt_int(e.late), fmt_ms(lat.get("p50")), fmt_ms(lat.get("p99")),
-            fmt_ms(lat.get("max")), fmt_ms(e.compute_us_p50),
-        ])
+        rows.append(
+            [
+                _label_layout(key[0]),
+                _label_dataset(key[1]),
+                str(e.transport or "n/a"),
+                fmt_int(e.samples),
+                fmt_int(e.received),
+                fmt_int(e.lost),
+                fmt_int(e.duplicates),
+                fmt_int(e.late),
+                fmt_ms(lat.get("p50")),
+                fmt_ms(lat.get("p99")),
+                fmt_ms(lat.get("max")),
+                fmt_ms(e.compute_us_p50),
+            ]
+        )
     out = ["## Link: loss, duplicates, deadline misses, latency", ""]
     if not rows:
         return out + ["No HIL runs in summary.json.", ""]
-    header = ["layout", "dataset", "transport", "samples", "received", "lost", "duplicates",
-              "late", "latency p50 [ms]", "p99 [ms]", "max [ms]", "compute p50 [µs]"]
+    header = [
+        "layout",
+        "dataset",
+        "transport",
+        "samples",
+        "received",
+        "lost",
+        "duplicates",
+        "late",
+        "latency p50 [ms]",
+        "p99 [ms]",
+        "max [ms]",
+        "compute p50 [µs]",
+    ]
     return out + [
-        _table(header, rows, "lllrrrrrrrrr"), "",
+        _table(header, rows, "lllrrrrrrrrr"),
+        "",
         "late = estimates later than one sample period (deadline misses, realtime pacing); "
-        "latency = per-sample delay of the HIL estimate as the evaluator measures it.", "",
+        "latency = per-sample delay of the HIL estimate as the evaluator measures it.",
+        "",
     ]
 
 
@@ -323,8 +391,10 @@ def _models_section(rep: ReportInput) -> list[str]:
     elif not model_ids:
         out.append("- n/a")
     if model_ids:
-        out += ["", "Artifact ids answering the HIL runs: "
-                + ", ".join(f"`{m}`" for m in model_ids)]
+        out += [
+            "",
+            "Artifact ids answering the HIL runs: " + ", ".join(f"`{m}`" for m in model_ids),
+        ]
     return [*out, ""]
 
 
@@ -400,8 +470,10 @@ def _inline(value: Any) -> str:
 def text_table5(rows: list[SummaryRow]) -> str:
     """The paper's Table 5 as fixed-width text (the demo prints it; the README shows it)."""
     by = {(r.key, r.mode): r for r in rows}
-    head = (f"{'layout':8} {'dataset':8} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
-            f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms")
+    head = (
+        f"{'layout':8} {'dataset':8} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
+        f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms"
+    )
     lines = [head, "-" * len(head)]
     empty = SummaryRow("", "", "")
     for key in sorted({r.key for r in rows}):
@@ -415,24 +487,27 @@ def text_table5(rows: list[SummaryRow]) -> str:
             f"{key[0]:8} {key[1]:8} {fmt_mspe(sim.mspe):>10} {fmt_pct(sim.mape):>9}"
             f" {fmt_mspe(hil.mspe):>10} {fmt_pct(hil.mape):>9}"
             f" {fmt_pct(paper.get('mape')):>10}  {str(hil.identical_to_sim):9}"
-            f" {lost:>5} {late:>5}  {lat_text}")
+            f" {lost:>5} {late:>5}  {lat_text}"
+        )
     return "\n".join(lines)
 
 
 def readme_block(run_dir: Path, rows: list[SummaryRow], info: dict) -> str:
     """The README's results block (markers included) for a run."""
     what = ", ".join(str(x) for x in (info.get("transport"), info.get("pace")) if x)
-    return "\n".join([
-        f"{README_BEGIN} (generated by: soc-hil report RUN --update-readme README.md; "
-        "do not edit) -->",
-        f"Run `{info.get('run') or Path(run_dir).name}` (commit `{info.get('git_commit') or 'n/a'}`"
-        f"{', ' + what if what else ''}):",
-        "",
-        "```",
-        text_table5(rows),
-        "```",
-        README_END,
-    ])
+    name, commit = info.get("run") or Path(run_dir).name, info.get("git_commit") or "n/a"
+    return "\n".join(
+        [
+            f"{README_BEGIN} (generated by: soc-hil report RUN --update-readme README.md; "
+            "do not edit) -->",
+            f"Run `{name}` (commit `{commit}`{', ' + what if what else ''}):",
+            "",
+            "```",
+            text_table5(rows),
+            "```",
+            README_END,
+        ]
+    )
 
 
 def update_readme(readme: Path, run_dir: Path) -> Path:
@@ -446,7 +521,7 @@ def update_readme(readme: Path, run_dir: Path) -> Path:
     if not rows:
         raise ValueError(f"{run_dir}: no summary rows to put in {readme}")
     block = readme_block(run_dir, rows, info)
-    readme.write_text(text[:begin] + block + text[end + len(README_END):], encoding="utf-8")
+    readme.write_text(text[:begin] + block + text[end + len(README_END) :], encoding="utf-8")
     return readme
 
 
@@ -454,8 +529,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from nodes.evaluator.view import add_run_args
 
     add_run_args(parser, "run folder or run name")
-    parser.add_argument("--update-readme", type=Path, default=None, metavar="FILE",
-                        help="also write the run's Table 5 into FILE's results block")
+    parser.add_argument(
+        "--update-readme",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="also write the run's Table 5 into FILE's results block",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

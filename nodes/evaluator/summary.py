@@ -138,8 +138,11 @@ def load_summary(run_dir: Path) -> tuple[dict, list[SummaryRow]]:
     if not isinstance(data, dict):
         raise ValueError(f"bad summary {path}: expected a JSON object, got {type(data).__name__}")
     runs = data.pop("runs", [])
-    rows = [SummaryRow.from_dict(r) for r in runs if isinstance(r, dict)] if isinstance(
-        runs, list) else []
+    rows = (
+        [SummaryRow.from_dict(r) for r in runs if isinstance(r, dict)]
+        if isinstance(runs, list)
+        else []
+    )
     return data, rows
 
 

@@ -22,6 +22,7 @@ from nodes.errors import UserError
 
 log = logging.getLogger(__name__)
 
+
 def recordings_roots(root: Path | None = None) -> list[Path]:
     """Where runs are looked for: ``root`` if given, else ./recordings."""
     return [Path(root) if root is not None else paths.recordings_dir()]

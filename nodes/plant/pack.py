@@ -248,8 +248,9 @@ def _scalar_or_array(x: np.ndarray):
     return float(x) if x.ndim == 0 else x
 
 
-def _lookup(params: PackParams, table: np.ndarray, soc, temperature_C, *, arrhenius: bool,
-            log: bool) -> tuple[np.ndarray, np.ndarray]:
+def _lookup(
+    params: PackParams, table: np.ndarray, soc, temperature_C, *, arrhenius: bool, log: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear look-up of a (n_temp, n_soc) table (of its log when `log`); also returns how far
     beyond the table temperatures each point lies (the Arrhenius extrapolation term)."""
     soc, temp = _check_inputs(soc, temperature_C)
@@ -266,8 +267,9 @@ def ocv_V(params: PackParams, soc, temperature_C):
 
 def r0_ohm(params: PackParams, soc, temperature_C):
     """Pack ohmic resistance R0 [ohm]; Arrhenius in T between and beyond the table temperatures."""
-    ln_r, beyond = _lookup(params, params.r0_table_ohm, soc, temperature_C, arrhenius=True,
-                           log=True)
+    ln_r, beyond = _lookup(
+        params, params.r0_table_ohm, soc, temperature_C, arrhenius=True, log=True
+    )
     ea_over_r = params.activation_energy_J_per_mol / GAS_CONSTANT_J_PER_MOL_K
     return _scalar_or_array(np.exp(ln_r + ea_over_r * beyond))
 

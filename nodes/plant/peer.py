@@ -72,8 +72,12 @@ class PlantStats:
 
     def as_dict(self, rtt_us: np.ndarray) -> dict:
         return {
-            "samples": self.samples, "sent": self.sent, "resent": self.resent,
-            "lost": self.lost, "answered": self.answered, "wall_s": self.wall_s,
+            "samples": self.samples,
+            "sent": self.sent,
+            "resent": self.resent,
+            "lost": self.lost,
+            "answered": self.answered,
+            "wall_s": self.wall_s,
             "samples_per_s": self.samples / self.wall_s if self.wall_s > 0 else None,
             "rtt_us": percentiles(rtt_us),
         }
@@ -93,9 +97,17 @@ class RunSender:
         self._decoder = Decoder(Estimate)
         self._lock = threading.Lock()
         self._progress = threading.Condition(self._lock)
-        self._rows = list(zip(run.time_s.tolist(), run.current_A.tolist(),
-                              run.voltage_V.tolist(), run.temperature_C.tolist(),
-                              run.soc.tolist(), run.current_true_A.tolist(), strict=True))
+        self._rows = list(
+            zip(
+                run.time_s.tolist(),
+                run.current_A.tolist(),
+                run.voltage_V.tolist(),
+                run.temperature_C.tolist(),
+                run.soc.tolist(),
+                run.current_true_A.tolist(),
+                strict=True,
+            )
+        )
         self.sent_s = np.full(run.n, np.nan)
         self.arrival_s = np.full(run.n, np.nan)
         self.sent = 0  # samples [0, sent) have been sent
@@ -106,9 +118,11 @@ class RunSender:
 
     def _encode(self, k: int) -> tuple[int, bytes, bytes]:
         t, i_meas, v, temp, soc, i_true = self._rows[k]
-        return (k, encode(Reference(seq=k, time_s=t, soc=soc, current_true_A=i_true)),
-                encode(Measurement(seq=k, time_s=t, current_A=i_meas, voltage_V=v,
-                                   temperature_C=temp)))
+        return (
+            k,
+            encode(Reference(seq=k, time_s=t, soc=soc, current_true_A=i_true)),
+            encode(Measurement(seq=k, time_s=t, current_A=i_meas, voltage_V=v, temperature_C=temp)),
+        )
 
     def _send(self, k: int) -> None:
         # The frames of sample k were encoded while k-1 was in flight: off the round trip.
@@ -161,8 +175,7 @@ class RunSender:
                         self._pub["measurement"].put(self._last_measurement)
                     else:  # give up on this sample: count it lost and go on
                         self.stats.lost += 1
-                        log.warning("no estimate for sample %d after %d sends", last,
-                                    retries + 1)
+                        log.warning("no estimate for sample %d after %d sends", last, retries + 1)
                         if self.sent == self.run.n:
                             break
                         self._send(self.sent)
@@ -186,10 +199,20 @@ class RunSender:
                 self._progress.wait_for(lambda: self.answered(self.sent - 1), timeout_s)
 
 
-def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: float | None = None,
-                run_id: str | None = None, lockstep_timeout_s: float = 1.0, retries: int = 5,
-                wait_s: float = 30.0, stop: StopFlag | None = None,
-                progress: bool = True, expect_evaluator: bool = True) -> dict:
+def publish_run(
+    transport: Transport,
+    run: Dataset,
+    *,
+    pace: Pace,
+    initial_soc: float | None = None,
+    run_id: str | None = None,
+    lockstep_timeout_s: float = 1.0,
+    retries: int = 5,
+    wait_s: float = 30.0,
+    stop: StopFlag | None = None,
+    progress: bool = True,
+    expect_evaluator: bool = True,
+) -> dict:
     """Send `run` through `transport`; returns the plant's statistics (round trips in µs)."""
     stop = stop or StopFlag()
     soc0 = float(run.soc[0]) if initial_soc is None else float(initial_soc)
@@ -200,12 +223,19 @@ def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: 
     transport.declare_alive("plant")
     # A UDP probe needs an answer from every configured listener of a stream, the evaluator's
     # included: without an evaluator the plant starts unprobed over UDP.
-    streams = (("measurement", "reference", "run") if expect_evaluator
-               else ("measurement",) if transport.name != "udp" else ())
+    streams = (
+        ("measurement", "reference", "run")
+        if expect_evaluator
+        else ("measurement",)
+        if transport.name != "udp"
+        else ()
+    )
     for stream in streams:
         if not transport.wait_for_subscribers(stream, wait_s):
-            raise UserError(f"nobody subscribed to {stream!r} on rig {transport.rig!r} within "
-                            f"{wait_s:g} s (start the estimator/evaluator, check --connect)")
+            raise UserError(
+                f"nobody subscribed to {stream!r} on rig {transport.rig!r} within "
+                f"{wait_s:g} s (start the estimator/evaluator, check --connect)"
+            )
     # A peer declares its liveliness token after all its subscriptions: seeing it means the
     # peer is fully up (no-op over UDP, where the probes above did that).
     for role in ("estimator", "evaluator") if expect_evaluator else ("estimator",):
@@ -213,8 +243,15 @@ def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: 
             raise UserError(f"no {role} alive on rig {transport.rig!r} within {wait_s:g} s")
 
     def control(event: str, seq: int) -> None:
-        msg = RunControl(seq=seq, event=event, run_id=run_id, dataset=wire_name(run.name), samples=run.n,
-                         sample_period_s=run.sample_period_s, initial_soc=soc0)
+        msg = RunControl(
+            seq=seq,
+            event=event,
+            run_id=run_id,
+            dataset=wire_name(run.name),
+            samples=run.n,
+            sample_period_s=run.sample_period_s,
+            initial_soc=soc0,
+        )
         # Control messages are rare and a lost one stalls a UDP run: send each three times
         # (receivers ignore repeats of the same run_id/event).
         for _ in range(3 if transport.name == "udp" else 1):
@@ -222,8 +259,14 @@ def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: 
 
     control("start", 0)
     t_start = time.perf_counter()
-    bar = tqdm(total=run.n, desc=f"{run.name} ({pace})", unit="sample", disable=None if progress else True,
-               leave=False, mininterval=0.25)
+    bar = tqdm(
+        total=run.n,
+        desc=f"{run.name} ({pace})",
+        unit="sample",
+        disable=None if progress else True,
+        leave=False,
+        mininterval=0.25,
+    )
     try:
         if pace.lockstep:
             sender.send_lockstep(stop, lockstep_timeout_s, retries, bar)
@@ -240,41 +283,91 @@ def publish_run(transport: Transport, run: Dataset, *, pace: Pace, initial_soc: 
     stats = sender.stats
     stats.answered = int(np.isfinite(sender.arrival_s).sum())
     result = stats.as_dict((sender.arrival_s - sender.sent_s) * 1e6)
-    result.update(run_id=run_id, dataset=wire_name(run.name), pace=str(pace), transport=transport.name)
+    result.update(
+        run_id=run_id, dataset=wire_name(run.name), pace=str(pace), transport=transport.name
+    )
     return result
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--data", type=existing_file, metavar="CSV",
-                     help="replay a dataset CSV (soc-hil datasets)")
-    src.add_argument("--cycle", metavar="NAME",
-                     help="simulate the pack live over a drive cycle (udds, hwfet, us06, "
-                     "wltc_3a, wltc_3b)")
-    parser.add_argument("--strategy", choices=("cd", "cs"), default="cs",
-                        help="--cycle energy management: charge-depleting or charge-sustaining")
-    parser.add_argument("--soc0", type=fraction, default=None, metavar="X",
-                        help="--cycle: true initial SOC of the pack (default: the strategy's)")
-    parser.add_argument("--seed", type=int_at_least(0), default=0,
-                        help="--cycle: sensor-error seed")
-    parser.add_argument("--pace", type=pace, default=Pace.parse("realtime"),
-                        help="realtime (default, 10 Hz) | Nx (e.g. 20x) | lockstep")
-    parser.add_argument("--initial-soc", type=fraction, default=None, metavar="X",
-                        help="stored SOC announced to the estimator (default: the true initial "
-                        "SOC of the run)")
-    parser.add_argument("--limit", type=int_at_least(2), default=None, metavar="N",
-                        help="send only the first N samples")
+    src.add_argument(
+        "--data", type=existing_file, metavar="CSV", help="replay a dataset CSV (soc-hil datasets)"
+    )
+    src.add_argument(
+        "--cycle",
+        metavar="NAME",
+        help="simulate the pack live over a drive cycle (udds, hwfet, us06, wltc_3a, wltc_3b)",
+    )
+    parser.add_argument(
+        "--strategy",
+        choices=("cd", "cs"),
+        default="cs",
+        help="--cycle energy management: charge-depleting or charge-sustaining",
+    )
+    parser.add_argument(
+        "--soc0",
+        type=fraction,
+        default=None,
+        metavar="X",
+        help="--cycle: true initial SOC of the pack (default: the strategy's)",
+    )
+    parser.add_argument(
+        "--seed", type=int_at_least(0), default=0, help="--cycle: sensor-error seed"
+    )
+    parser.add_argument(
+        "--pace",
+        type=pace,
+        default=Pace.parse("realtime"),
+        help="realtime (default, 10 Hz) | Nx (e.g. 20x) | lockstep",
+    )
+    parser.add_argument(
+        "--initial-soc",
+        type=fraction,
+        default=None,
+        metavar="X",
+        help="stored SOC announced to the estimator (default: the true initial SOC of the run)",
+    )
+    parser.add_argument(
+        "--limit",
+        type=int_at_least(2),
+        default=None,
+        metavar="N",
+        help="send only the first N samples",
+    )
     parser.add_argument("--run-id", default=None, help="run identifier (default: random)")
-    parser.add_argument("--lockstep-timeout-s", type=positive_float, default=1.0, metavar="S",
-                        help="lockstep: resend a measurement unanswered after S seconds (1.0)")
-    parser.add_argument("--retries", type=int_at_least(0), default=5, metavar="N",
-                        help="lockstep: resends of a measurement before it counts as lost")
-    parser.add_argument("--wait-s", type=positive_float, default=30.0, metavar="S",
-                        help="how long to wait for the estimator and evaluator to subscribe")
-    parser.add_argument("--stats-json", default=None, metavar="PATH",
-                        help="write the plant's statistics (round trips, rate) as JSON")
-    parser.add_argument("--without-evaluator", action="store_true",
-                        help="do not wait for an evaluator to subscribe (benchmarks)")
+    parser.add_argument(
+        "--lockstep-timeout-s",
+        type=positive_float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: resend a measurement unanswered after S seconds (1.0)",
+    )
+    parser.add_argument(
+        "--retries",
+        type=int_at_least(0),
+        default=5,
+        metavar="N",
+        help="lockstep: resends of a measurement before it counts as lost",
+    )
+    parser.add_argument(
+        "--wait-s",
+        type=positive_float,
+        default=30.0,
+        metavar="S",
+        help="how long to wait for the estimator and evaluator to subscribe",
+    )
+    parser.add_argument(
+        "--stats-json",
+        default=None,
+        metavar="PATH",
+        help="write the plant's statistics (round trips, rate) as JSON",
+    )
+    parser.add_argument(
+        "--without-evaluator",
+        action="store_true",
+        help="do not wait for an evaluator to subscribe (benchmarks)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
@@ -292,8 +385,9 @@ def _run_from_args(args: argparse.Namespace) -> Dataset:
 
     if args.cycle not in CYCLE_NAMES:
         raise UserError(f"bad --cycle {args.cycle!r}: known cycles are {', '.join(CYCLE_NAMES)}")
-    return run_from_cycle(args.cycle, args.strategy, soc0=args.soc0, seed=args.seed,
-                          limit=args.limit)
+    return run_from_cycle(
+        args.cycle, args.strategy, soc0=args.soc0, seed=args.seed, limit=args.limit
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -301,11 +395,19 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="plant") as transport:
         write_ready_file(args.ready_file)
-        stats = publish_run(transport, plant_run, pace=args.pace, initial_soc=args.initial_soc,
-                            run_id=args.run_id, lockstep_timeout_s=args.lockstep_timeout_s,
-                            retries=args.retries, wait_s=args.wait_s, stop=stop,
-                            progress=not args.no_progress,
-                            expect_evaluator=not args.without_evaluator)
+        stats = publish_run(
+            transport,
+            plant_run,
+            pace=args.pace,
+            initial_soc=args.initial_soc,
+            run_id=args.run_id,
+            lockstep_timeout_s=args.lockstep_timeout_s,
+            retries=args.retries,
+            wait_s=args.wait_s,
+            stop=stop,
+            progress=not args.no_progress,
+            expect_evaluator=not args.without_evaluator,
+        )
     log.info("plant done: %s", json.dumps(stats))
     if args.stats_json:
         Path(args.stats_json).write_text(json.dumps(stats, indent=2) + "\n")
