@@ -47,6 +47,7 @@ def test_demo_runs_three_processes_and_matches_simulation(data_dir, tmp_path, tr
         "3000",
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "\r" not in proc.stderr  # progress bars only on a terminal
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["runs"]
     assert len(rows) == 8
