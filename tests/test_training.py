@@ -383,3 +383,52 @@ def test_replay_copies_are_the_pack_model_from_other_states():
     assert len({round(float(o[3][0]), 6) for o in out}) == 3
     with pytest.raises(ValueError, match="too short"):
         replay_copies(rec.current_true_A[:10], rec.current_A[:10], 1, np.random.default_rng(0))
+
+
+def test_recorded_command_has_every_option_that_shapes_the_model():
+    import argparse
+
+    from training.cli import TRAIN_OPTIONS, configure, train_command
+
+    p = argparse.ArgumentParser()
+    configure(p)
+    argv = [
+        "--layout",
+        "2",
+        "--data",
+        "d/train.csv",
+        "--out",
+        "m.json",
+        "--seed",
+        "4",
+        "--method",
+        "observer",
+        "--no-temperature",
+        "--hidden",
+        "5",
+        "--epochs",
+        "7",
+        "--closed-loop-epochs",
+        "3",
+        "--starts",
+        "2",
+        "--augment-rc",
+        "--jacobian",
+        "torch",
+        "--threads",
+        "2",
+        "--no-progress",
+    ]
+    for _key, flag, kind, _text in TRAIN_OPTIONS:
+        argv += [flag, "3" if kind is int else "0.5"]
+    cmd = train_command(p.parse_args(argv))
+    # the recorded command, run again, parses to the same model-shaping options
+    again = p.parse_args([*cmd.split()[2:], "--out", "x.json"])
+    shaping = {
+        k: v for k, v in vars(p.parse_args(argv)).items() if k not in ("out", "no_progress", "data")
+    }
+    assert {k: v for k, v in vars(again).items() if k in shaping} == shaping
+    assert "--out" not in cmd and "--no-progress" not in cmd
+    assert train_command(p.parse_args(["--layout", "1", "--out", "m.json"])) == (
+        "soc-hil train --layout 1 --data train.csv --seed 0"
+    )
