@@ -7,7 +7,15 @@ import time
 import uuid
 from collections.abc import Callable
 
-from codec import Decoder
+from codec import Decoder, Estimate, Measurement, Reference, RunControl
+
+#: one valid message of each stream
+MESSAGES = {
+    "measurement": Measurement(0, 0.0, 12.5, 50.1, 25.0),
+    "reference": Reference(0, 0.0, 0.8, 12.0),
+    "estimate": Estimate(0, 0.0, 0.79, "layout2:0123abcd", 5.5),
+    "run": RunControl(0, "start", "run-1", "test_a", 100, 0.1, 0.8),
+}
 
 
 def unique_rig() -> str:

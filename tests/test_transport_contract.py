@@ -12,17 +12,11 @@ import threading
 
 import pytest
 
-from codec import Decoder, Estimate, Measurement, Reference, RunControl, encode
-from tests.helpers import Inbox, wait_until
+from codec import Decoder, Measurement, encode
+from tests.helpers import MESSAGES, Inbox, wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
-MESSAGES = {
-    "measurement": Measurement(0, 0.0, 12.5, 50.1, 25.0),
-    "reference": Reference(0, 0.0, 0.8, 12.0),
-    "estimate": Estimate(0, 0.0, 0.79, "layout2:0123abcd", 5.5),
-    "run": RunControl(0, "start", "run-1", "test_a", 100, 0.1, 0.8),
-}
 #: stream -> (role that sends it, role that receives it), for the UDP role defaults
 ROLES = {
     "measurement": ("plant", "estimator"),

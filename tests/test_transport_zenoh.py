@@ -18,16 +18,9 @@ from nodes.transport import (
     zenoh_mesh_args,
     zenoh_star_args,
 )
-from tests.helpers import Inbox, wait_until
+from tests.helpers import MESSAGES, Inbox, wait_until
 
 pytestmark = pytest.mark.timeout(60)
-
-MESSAGES = {
-    "measurement": Measurement(0, 0.0, 12.5, 50.1, 25.0),
-    "reference": Reference(0, 0.0, 0.8, 12.0),
-    "estimate": Estimate(0, 0.0, 0.79, "layout2:0123abcd", 5.5),
-    "run": RunControl(0, "start", "run-1", "test_a", 100, 0.1, 0.8),
-}
 
 
 @pytest.mark.timeout(90)

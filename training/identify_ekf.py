@@ -33,10 +33,8 @@ import numpy as np
 
 from nodes.plant.derive_tables import (
     CITATION,
-    TEMPERATURE_DIRS,
     _levels,
-    _load,
-    _one,
+    characterisation_tests,
     fit_arrhenius,
     hppc_pulses,
 )
@@ -79,18 +77,8 @@ def rest_ocv(d: dict[str, np.ndarray], capacity_Ah: float) -> np.ndarray:
 
 def identify(data_dir: Path) -> dict:
     """The EKF's pack-level parameters from ``data_dir/characterization/<T>/``."""
-    char = Path(data_dir) / "characterization"
-    if not char.is_dir():
-        raise FileNotFoundError(f"no characterization/ folder in {data_dir}")
     temps, ocv, r0, r1, tau1, caps = [], [], [], [], [], []
-    for name, temp in sorted(TEMPERATURE_DIRS.items(), key=lambda kv: kv[1]):
-        folder = char / name
-        if not folder.is_dir():
-            log.warning("skipping missing temperature folder %s", folder)
-            continue
-        c20 = _load(_one(folder, "*C20DisCh_parsed.csv"))
-        capacity_Ah = float(-c20["capacity_Ah"][int(np.argmin(c20["voltage_V"]))])
-        hppc = _load(_one(folder, "*HPPC_parsed.csv"))
+    for temp, capacity_Ah, _c20, hppc in characterisation_tests(data_dir):
         lv = _levels(hppc_pulses(hppc, capacity_Ah))
         band = (lv[:, 0] >= SOC_BAND[0]) & (lv[:, 0] <= SOC_BAND[1])
         temps.append(temp)
@@ -101,7 +89,7 @@ def identify(data_dir: Path) -> dict:
         tau1.append(float(np.median(lv[band, 3])))
         log.info("T=%g degC: %d OCV points, R0=%.1f mOhm", temp, len(ocv[-1]), 1e3 * r0[-1])
     if 25.0 not in temps:
-        raise ValueError(f"need the 25 degC tests in {char} for the pack scaling")
+        raise ValueError(f"need the 25 degC tests in {data_dir} for the pack scaling")
     q_ref = caps[temps.index(25.0)]
     r_scale = N_SERIES * q_ref / PACK_CAPACITY_AH
     ea, _ = fit_arrhenius(np.asarray(temps), np.asarray(r0))

@@ -162,21 +162,28 @@ def fit_arrhenius(temperature_C: np.ndarray, r0_ohm: np.ndarray) -> tuple[float,
     return float(slope * GAS_CONSTANT_J_PER_MOL_K), float(intercept)
 
 
-def derive(data_dir: Path) -> dict:
-    """All cell tables from the LG HG2 folder (which holds ``characterization/<T>/``)."""
+def characterisation_tests(data_dir: Path):
+    """Per test temperature, ascending: (temperature [degC], C/20 capacity [Ah], C/20 columns,
+    HPPC columns) from ``data_dir/characterization/<T>/``; missing folders are skipped."""
     char = Path(data_dir) / "characterization"
     if not char.is_dir():
         raise FileNotFoundError(f"no characterization/ folder in {data_dir}")
-    temps, ocv_rows, r0_rows, r1_rows, tau_rows, caps, levels_out = [], [], [], [], [], [], {}
     for name, temp in sorted(TEMPERATURE_DIRS.items(), key=lambda kv: kv[1]):
         folder = char / name
         if not folder.is_dir():
             log.warning("skipping missing temperature folder %s", folder)
             continue
         c20 = _load(_one(folder, "*C20DisCh_parsed.csv"))
-        k_end = int(np.argmin(c20["voltage_V"]))
-        capacity_Ah = float(-c20["capacity_Ah"][k_end])
-        lv = _levels(hppc_pulses(_load(_one(folder, "*HPPC_parsed.csv")), capacity_Ah))
+        capacity_Ah = float(-c20["capacity_Ah"][int(np.argmin(c20["voltage_V"]))])
+        yield temp, capacity_Ah, c20, _load(_one(folder, "*HPPC_parsed.csv"))
+
+
+def derive(data_dir: Path) -> dict:
+    """All cell tables from the LG HG2 folder (which holds ``characterization/<T>/``)."""
+    char = Path(data_dir) / "characterization"
+    temps, ocv_rows, r0_rows, r1_rows, tau_rows, caps, levels_out = [], [], [], [], [], [], {}
+    for temp, capacity_Ah, c20, hppc in characterisation_tests(data_dir):
+        lv = _levels(hppc_pulses(hppc, capacity_Ah))
         r0 = np.interp(SOC_GRID, lv[:, 0], lv[:, 1])
         r1 = np.interp(SOC_GRID, lv[:, 0], lv[:, 2])
         tau = np.interp(SOC_GRID, lv[:, 0], lv[:, 3])
