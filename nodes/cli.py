@@ -23,6 +23,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.cli", "train a NARX estimator with Levenberg-Marquardt"),
     "evaluate": ("nodes.evaluator.cli", "run an estimator offline over a dataset, print metrics"),
     "plant": ("nodes.plant.peer", "run the plant peer (pack model or dataset replay)"),
+    "validate-plant": (
+        "nodes.plant.validate",
+        "drive the plant with a measured file's current, compare voltage and temperature",
+    ),
     "estimator": ("nodes.estimator.peer", "run the estimator peer"),
     "evaluator": ("nodes.evaluator.peer", "run the evaluator peer (metrics, recordings)"),
     "demo": ("nodes.demo", "the paper's HIL experiment: 3 peers, 2 layouts, 2 datasets"),

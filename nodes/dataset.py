@@ -9,6 +9,18 @@ runner, training): the step of sample k is ``time_s[k] − time_s[k−1]``; the 
 the nominal period, take the median of the steps (:func:`sample_period_s`).
 
 numpy only: the plant writes these files, the evaluator and training read them.
+
+Two file formats are read (:func:`load_csv` tells them apart by the header):
+
+* the dataset CSV that ``soc-hil datasets`` writes (:data:`COLUMNS`, pack level);
+* measured LG 18650HG2 drive cycles as parsed by the public redistribution of the McMaster data
+  (``Time [s], Voltage [V], Current [A], Temperature [degC], ..., SOC [-]``, cell level): the
+  current is flipped to positive = discharge; ``Temperature [degC]`` is the cell temperature;
+  ``SOC [-]`` is the reference. That reference is coulomb-counted from a full charge and starts a
+  hair above 1 (e.g. 1.0026): values within :data:`SOC_SLACK` of 0..1 are clipped into it, values
+  further out are an error. The measured current is also ``current_true_A`` (the reference was
+  counted from it). Time steps are kept as measured (0.5–1.1 s); a step that is not positive is
+  an error naming the row.
 """
 
 from __future__ import annotations
@@ -39,6 +51,10 @@ COLUMNS = (
     "mode",
 )
 REQUIRED_COLUMNS = COLUMNS[:6]
+#: columns that identify a measured LG 18650HG2 drive-cycle file
+LG_HG2_COLUMNS = ("Time [s]", "Voltage [V]", "Current [A]", "Temperature [degC]", "SOC [-]")
+#: how far outside 0..1 a measured reference SOC may be and still be clipped into it
+SOC_SLACK = 0.01
 _FORMATS = ("{:.1f}", "{:.3f}", "{:.6f}", "{:.5f}", "{:.4f}", "{:.12f}", "{:.3f}", "{:d}")
 
 
@@ -71,6 +87,8 @@ class Dataset:
     temperature_C: np.ndarray
     soc: np.ndarray
     extra: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    #: "pack" (the 48 V pack of the datasets) or "cell" (one measured cell)
+    level: str = "pack"
 
     @property
     def n(self) -> int:
@@ -119,11 +137,16 @@ def load_csv(path) -> Dataset:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"dataset not found: {path}")
-    with path.open() as fh:
+    with path.open(encoding="utf-8-sig") as fh:
         header = [h.strip() for h in fh.readline().split(",")]
+    if all(c in header for c in LG_HG2_COLUMNS):
+        return _load_lg_hg2(path, header)
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing)}")
+        raise ValueError(
+            f"{path}: neither a dataset CSV (missing column(s) {', '.join(missing)}) nor a "
+            f"measured LG HG2 file (needs {', '.join(LG_HG2_COLUMNS)})"
+        )
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     if data.shape[0] == 0:
         raise ValueError(f"{path}: no data rows")
@@ -133,3 +156,35 @@ def load_csv(path) -> Dataset:
             raise ValueError(f"{path}: non-finite value in column {c}")
     extra = {h: v for h, v in cols.items() if h not in REQUIRED_COLUMNS}
     return Dataset(path.stem, *(cols[c] for c in REQUIRED_COLUMNS), extra=extra)
+
+
+def _load_lg_hg2(path: Path, header: list[str]) -> Dataset:
+    """A measured LG 18650HG2 drive-cycle file as a cell-level :class:`Dataset`."""
+    idx = [header.index(c) for c in LG_HG2_COLUMNS]
+    data = np.genfromtxt(
+        path, delimiter=",", skip_header=1, usecols=idx, ndmin=2, encoding="utf-8-sig"
+    )
+    if data.shape[0] < 2:
+        raise ValueError(f"{path}: fewer than 2 data rows")
+    t, v, i, temp, soc = (np.ascontiguousarray(data[:, k]) for k in range(5))
+    for name, col in zip(LG_HG2_COLUMNS, (t, v, i, temp, soc), strict=True):
+        bad = np.flatnonzero(~np.isfinite(col))
+        if bad.size:
+            raise ValueError(f"{path}: non-finite {name} in data row {bad[0] + 1}")
+    steps = np.diff(t)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        raise ValueError(
+            f"{path}: time does not increase at data row {bad[0] + 2} "
+            f"({t[bad[0]]!r} s -> {t[bad[0] + 1]!r} s)"
+        )
+    out = np.flatnonzero((soc < -SOC_SLACK) | (soc > 1.0 + SOC_SLACK))
+    if out.size:
+        raise ValueError(
+            f"{path}: reference SOC [-] {soc[out[0]]!r} at data row {out[0] + 1} is outside "
+            f"0..1 by more than {SOC_SLACK}"
+        )
+    current = -i  # the files count discharge as negative
+    return Dataset(
+        path.stem, t, current, current.copy(), v, temp, np.clip(soc, 0.0, 1.0), level="cell"
+    )
