@@ -35,7 +35,7 @@ def test_lg_hg2_file_is_read_at_cell_level_with_discharge_positive():
     assert np.array_equal(ds.time_s, raw["Time [s]"])  # steps as measured
     assert raw["SOC [-]"][0] > 1.0 and ds.soc[0] == 1.0  # a hair above 1 is clipped
     assert np.array_equal(ds.soc[1:], raw["SOC [-]"][1:])
-    assert 0.4 < np.min(np.diff(ds.time_s)) and np.max(np.diff(ds.time_s)) < 1.2
+    assert np.min(np.diff(ds.time_s)) > 0.4 and np.max(np.diff(ds.time_s)) < 1.2
 
 
 def _write(tmp_path, rows: list[str]) -> Path:
@@ -110,4 +110,4 @@ def test_every_shipped_measured_cycle_reads():
     for path in sorted(SHARED.glob("*/*.csv")):
         ds = load_csv(path)
         assert ds.level == "cell" and ds.n > 3000, path
-        assert 0.0 <= ds.soc.min() and ds.soc.max() <= 1.0
+        assert ds.soc.min() >= 0.0 and ds.soc.max() <= 1.0
