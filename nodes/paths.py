@@ -20,7 +20,7 @@ __all__ = [
     "model_file",
     "new_run_dir",
     "recordings_dir",
-    "tables_file",
+    "cell_model_file",
 ]
 
 #: names of the shipped NARX artifacts (``nodes/estimator/models/<name>.json``)
@@ -30,7 +30,7 @@ _MODELS = "nodes.estimator.models"  # package of the shipped artifacts and the E
 _PLANT_DATA = "nodes.plant.data"  # package of the cell tables and drive cycles
 
 EKF_PARAMS = "ekf_cell.json"
-TABLES = "cell_tables.json"
+CELL_MODEL = "cell_model.json"
 
 
 def _resource(package: str, name: str) -> Traversable:
@@ -49,9 +49,9 @@ def ekf_params_file() -> Traversable:
     return _resource(_MODELS, EKF_PARAMS)
 
 
-def tables_file() -> Traversable:
-    """The plant's OCV / R0 / R1 / τ1 tables (written by ``nodes.plant.derive_tables``)."""
-    return _resource(_PLANT_DATA, TABLES)
+def cell_model_file() -> Traversable:
+    """The plant's identified cell model (written by ``python -m nodes.plant.identify``)."""
+    return _resource(_PLANT_DATA, CELL_MODEL)
 
 
 def cycle_file(name: str) -> Traversable:

@@ -81,10 +81,12 @@ def test_tests_use_cycles_not_in_training():
         assert not train & {s.cycle for s in PROFILES[name].segments}, name
 
 
-def test_charge_conservation_in_the_files(ds):
+def test_charge_conservation_in_the_files(ds, ds_dir):
+    q = json.loads((ds_dir / "datasets.json").read_text())["capacity_Ah"]
+    assert q == pytest.approx(25.0, rel=2e-3)  # the pack's capacity at the 25 °C ambient
     for name, d in ds.items():
         dt = d.sample_period_s
-        coulomb = d.initial_soc() - np.cumsum(d.current_true_A) * dt / (25.0 * 3600.0)
+        coulomb = d.initial_soc(q) - np.cumsum(d.current_true_A) * dt / (q * 3600.0)
         assert np.max(np.abs(d.soc - coulomb)) < 1e-9, name
 
 
@@ -94,8 +96,17 @@ def test_current_sensor_error_within_class(ds):
         err = d.current_A - d.current_true_A
         bound = p.error_bound_A(d.current_true_A) + p.resolution_A
         assert np.all(np.abs(err) <= bound), name
-        assert err.max() > 0 and err.min() < 0, name  # positive and negative
         assert np.std(err) > 0.02, name
+        # a constant offset: the error at small currents is centred on one value, not on 0
+        small = np.abs(d.current_true_A) < 1.0
+        offset = np.median(err[small])
+        assert abs(np.mean(err[small]) - offset) < 0.01, name
+        assert abs(offset) <= p.offset_max_A + p.resolution_A, name
+    offsets = {
+        round(float(np.median((d.current_A - d.current_true_A)[np.abs(d.current_true_A) < 1.0])), 3)
+        for d in ds.values()
+    }
+    assert len(offsets) == len(ds)  # drawn per dataset
 
 
 def test_same_seed_same_files_other_seed_other_sensor(ds_dir, tmp_path):

@@ -126,12 +126,12 @@ def test_lm_config_validates():
         LMConfig(max_fail=0)
 
 
-def _small_record(n=4000, seed=0):
+def _small_record(n=4000, seed=0, soc0=0.8):
     from nodes.plant.pack import PackModel, default_pack_params
 
     rng = np.random.default_rng(seed)
     cur = np.clip(np.cumsum(rng.normal(0.0, 2.0, n)), -60.0, 60.0) + 10.0
-    sim = PackModel(default_pack_params(), 0.8).simulate(cur, 0.1)
+    sim = PackModel(default_pack_params(), soc0).simulate(cur, 0.1)
     meas = cur + 0.2 + rng.normal(0.0, 0.05, n)
     return sim["time_s"], Record(meas, sim["voltage_V"], sim["temperature_C"], sim["soc"], cur)
 
@@ -197,7 +197,7 @@ def test_training_is_deterministic_and_runtime_agrees(tmp_path):
 def test_train_cli_writes_a_loadable_artifact(tmp_path, capsys):
     from nodes.cli import main
 
-    t, rec = _small_record(3000, seed=1)
+    t, rec = _small_record(3000, seed=1, soc0=0.7)  # replayed chunks stay below full charge
     csv = tmp_path / "train.csv"
     cols = np.column_stack(
         [t, rec.current_A, rec.current_true_A, rec.voltage_V, rec.temperature_C, rec.soc]

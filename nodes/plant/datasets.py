@@ -187,7 +187,8 @@ def generate(out_dir: Path, seed: int = 0, progress: bool = True) -> dict[str, P
         "seed": seed,
         "sample_period_s": SAMPLE_PERIOD_S,
         "ambient_C": AMBIENT_C,
-        "capacity_Ah": params.capacity_Ah,
+        # what the plant counts charge with: the pack's capacity at the ambient temperature
+        "capacity_Ah": params.capacity_at(AMBIENT_C),
         "datasets": {},
     }
     with tqdm(

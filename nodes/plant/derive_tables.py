@@ -1,32 +1,18 @@
-"""Derive the cell tables OCV(SOC, T), R0(SOC, T), R1/tau1(SOC, T) from the LG 18650HG2 raw files.
+"""Reading the LG 18650HG2 characterisation tests (C/20 discharge, HPPC): the pieces the
+identifications share (``nodes.plant.identify`` for the plant, ``training.identify_ekf`` for
+the EKF).
 
 Data: Kollmeyer, P., Vidal, C., Naguib, M., Skells, M.: "LG 18650HG2 Li-ion Battery Data and
 Example Deep Neural Network xEV SOC Estimator Script", Mendeley Data, doi:10.17632/cp3473x7xv.3,
 McMaster University.
 
-Usage::
-
-    python -m nodes.plant.derive_tables --data /work/shared/data/lg_hg2 --out nodes/plant/data
-
-Method (per temperature, cell level, positive current = discharge):
-
-* C/20 discharge -> pseudo-OCV: the discharge branch of ``*_C20DisCh_parsed.csv`` is mapped to
-  SOC = 1 - discharged_Ah / Q_T (Q_T = C/20 capacity at that temperature) and corrected for the
-  small IR drop, OCV = V + I * (R0 + R1) with the HPPC values below; then resampled on a 0.01 SOC
-  grid and made strictly increasing in SOC.
-* HPPC discharge pulses -> R0 = dV / dI over the first 0.1 s sample after the current step;
-  the 40 s relaxation after each pulse -> one RC pair, V(t) = a - b exp(-t / tau1) fitted by a
-  grid over tau1 with linear least squares for a, b; R1 = b / (I (1 - exp(-t_pulse / tau1))).
-  Pulses at one SOC level are combined by the median.
-* Arrhenius: ln(mean R0 over SOC 0.2..0.9) = ln A + Ea / (R T), least squares over all
-  temperatures.
+``python -m nodes.plant.derive_tables --data DIR --out OUTDIR`` is kept as the old name of
+``python -m nodes.plant.identify``: it writes ``OUTDIR/cell_model.json``.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import logging
 import sys
 from pathlib import Path
@@ -46,9 +32,6 @@ TEMPERATURE_DIRS = {
     "25degC": 25.0,
     "40degC": 40.0,
 }
-SOC_GRID = np.round(np.linspace(0.0, 1.0, 101), 10)
-#: strict monotonicity of OCV: minimum rise per 0.01 SOC step [V]
-OCV_MIN_STEP_V = 1e-4
 CITATION = (
     "Kollmeyer, P., Vidal, C., Naguib, M., Skells, M.: LG 18650HG2 Li-ion Battery Data and "
     "Example Deep Neural Network xEV SOC Estimator Script, Mendeley Data, "
@@ -133,28 +116,6 @@ def _levels(pulses: np.ndarray) -> np.ndarray:
     return out[np.argsort(out[:, 0])]
 
 
-def c20_ocv(d: dict[str, np.ndarray], r_total) -> tuple[np.ndarray, float]:
-    """Pseudo-OCV on SOC_GRID from the C/20 discharge branch, and its capacity [Ah]."""
-    v, i, q = d["voltage_V"], d["current_A"], d["capacity_Ah"]
-    k_end = int(np.argmin(v))
-    capacity_Ah = float(-q[k_end])
-    mask = np.zeros(len(v), bool)
-    mask[: k_end + 1] = i[: k_end + 1] > 0.05
-    soc = 1.0 + q[mask] / capacity_Ah
-    ocv = v[mask] + i[mask] * r_total(soc)
-    order = np.argsort(soc)
-    grid_ocv = np.interp(SOC_GRID, soc[order], ocv[order])
-    return make_monotonic(grid_ocv), capacity_Ah
-
-
-def make_monotonic(ocv: np.ndarray) -> np.ndarray:
-    """Strictly increasing along the (ascending) SOC grid: running max plus a minimum step."""
-    out = np.array(ocv, float)
-    for j in range(1, len(out)):
-        out[j] = max(out[j], out[j - 1] + OCV_MIN_STEP_V)
-    return out
-
-
 def fit_arrhenius(temperature_C: np.ndarray, r0_ohm: np.ndarray) -> tuple[float, float]:
     """(Ea [J/mol], ln A) of ln R0 = ln A + Ea / (R T)."""
     x = 1.0 / (np.asarray(temperature_C) + KELVIN)
@@ -178,87 +139,17 @@ def characterisation_tests(data_dir: Path):
         yield temp, capacity_Ah, c20, _load(_one(folder, "*HPPC_parsed.csv"))
 
 
-def derive(data_dir: Path) -> dict:
-    """All cell tables from the LG HG2 folder (which holds ``characterization/<T>/``)."""
-    char = Path(data_dir) / "characterization"
-    temps, ocv_rows, r0_rows, r1_rows, tau_rows, caps, levels_out = [], [], [], [], [], [], {}
-    for temp, capacity_Ah, c20, hppc in characterisation_tests(data_dir):
-        lv = _levels(hppc_pulses(hppc, capacity_Ah))
-        r0 = np.interp(SOC_GRID, lv[:, 0], lv[:, 1])
-        r1 = np.interp(SOC_GRID, lv[:, 0], lv[:, 2])
-        tau = np.interp(SOC_GRID, lv[:, 0], lv[:, 3])
-        r_total = lv[:, 1] + lv[:, 2]
-        ocv, capacity_Ah = c20_ocv(c20, lambda s, lv=lv, r=r_total: np.interp(s, lv[:, 0], r))
-        log.info("T=%s degC: Q=%.3f Ah, %d HPPC levels", temp, capacity_Ah, len(lv))
-        temps.append(temp)
-        ocv_rows.append(ocv)
-        r0_rows.append(r0)
-        r1_rows.append(r1)
-        tau_rows.append(tau)
-        caps.append(capacity_Ah)
-        levels_out[str(temp)] = np.round(lv, 6).tolist()
-    if len(temps) < 2:
-        raise ValueError(f"need at least two temperatures in {char}, found {temps}")
-    temps_a = np.asarray(temps)
-    r0_a = np.asarray(r0_rows)
-    band = (SOC_GRID >= 0.2) & (SOC_GRID <= 0.9)
-    ea, ln_a = fit_arrhenius(temps_a, r0_a[:, band].mean(axis=1))
-    ref = temps.index(25.0) if 25.0 in temps else len(temps) // 2
-    return {
-        "source": CITATION,
-        "method": "nodes/plant/derive_tables.py",
-        "level": "cell (LG 18650HG2); scale to the pack with nodes.plant.pack",
-        "soc_grid": SOC_GRID.tolist(),
-        "temperature_grid_C": temps,
-        "capacity_Ah": caps,
-        "reference_capacity_Ah": caps[ref],
-        "ocv_V": np.round(ocv_rows, 6).tolist(),
-        "r0_ohm": np.round(r0_a, 7).tolist(),
-        "r1_ohm": np.round(r1_rows, 7).tolist(),
-        "tau1_s": np.round(tau_rows, 4).tolist(),
-        "activation_energy_J_per_mol": round(ea, 1),
-        "arrhenius_ln_prefactor": ln_a,
-        "r0_mean_soc_0p2_0p9_ohm": np.round(r0_a[:, band].mean(axis=1), 7).tolist(),
-        "hppc_levels_soc_r0_r1_tau1": levels_out,
-    }
-
-
-def write(tables: dict, out_dir: Path) -> list[Path]:
-    """Write ``cell_tables.json`` and a long-format ``cell_tables.csv`` to out_dir."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    js = out_dir / "cell_tables.json"
-    js.write_text(json.dumps(tables, indent=1) + "\n")
-    cs = out_dir / "cell_tables.csv"
-    with cs.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["temperature_C", "soc", "ocv_V", "r0_ohm", "r1_ohm", "tau1_s"])
-        for ti, temp in enumerate(tables["temperature_grid_C"]):
-            for si, soc in enumerate(tables["soc_grid"]):
-                w.writerow(
-                    [
-                        temp,
-                        soc,
-                        tables["ocv_V"][ti][si],
-                        tables["r0_ohm"][ti][si],
-                        tables["r1_ohm"][ti][si],
-                        tables["tau1_s"][ti][si],
-                    ]
-                )
-    return [js, cs]
-
-
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", type=Path, required=True, help="LG HG2 folder (has characterization/)")
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "data")
+    p = argparse.ArgumentParser(description="identify the plant's cell model (old name)")
+    p.add_argument("--data", type=Path, required=True, help="LG HG2 folder")
+    p.add_argument(
+        "--out", type=Path, default=Path(__file__).parent / "data", help="folder of cell_model.json"
+    )
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    tables = derive(args.data)
-    for path in write(tables, args.out):
-        print(path)
-    print(f"Ea = {tables['activation_energy_J_per_mol'] / 1000:.1f} kJ/mol")
-    return 0
+    from nodes.plant import identify
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    return identify.main(["--data", str(args.data), "--out", str(args.out / "cell_model.json")])
 
 
 if __name__ == "__main__":

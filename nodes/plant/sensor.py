@@ -1,14 +1,16 @@
 """Pack current sensor: what the BMS reads instead of the true current.
 
-Model (deterministic for a given ``numpy.random.Generator``): an open-loop Hall-effect
-automotive current probe of accuracy class 1 % of a 100 A full scale, written as the bound
-``|error| <= offset_max + gain_error_max |I| + drift_max + noise_max = 0.5 A + 0.5 % of reading``
-(<= 1 A = 1 % FS for |I| <= 100 A):
+Model (deterministic for a given ``numpy.random.Generator``, drawn once per dataset): an
+open-loop Hall-effect automotive current probe of accuracy class 1 % of a 100 A full scale,
+written as the bound ``|error| <= offset_max + gain_error_max |I| + drift_max + noise_max =
+0.5 A + 0.5 % of reading`` (<= 1 A = 1 % FS for |I| <= 100 A):
 
-* offset: constant, uniform in +-``offset_max_A`` (residual after the BMS's zero calibration);
+* offset: constant over the dataset, uniform in +-``offset_max_A`` (0.4 A: the residual after
+  the BMS's zero calibration). It does not average out: coulomb counting on the reading drifts
+  by offset x time, as it does on a vehicle;
 * gain error: constant, uniform in +-``gain_error_max`` (relative);
-* drift: slowly varying (thermal), a sum of three sinusoids with periods 300..3000 s and random
-  phases, peak amplitude ``drift_max_A`` in total, so it wanders positive and negative;
+* drift: optional slow (thermal) wander, a sum of three sinusoids with periods 300..3000 s and
+  random phases, peak amplitude ``drift_max_A`` in total (0 by default);
 * noise: white Gaussian, std ``noise_std_A``, clipped at +-``noise_max_A``;
 * resolution: the reading is quantised to ``resolution_A``.
 """
@@ -24,11 +26,11 @@ import numpy as np
 @dataclass(frozen=True)
 class CurrentSensorParams:
     full_scale_A: float = 100.0
-    offset_max_A: float = 0.2
+    offset_max_A: float = 0.4
     gain_error_max: float = 0.005
-    drift_max_A: float = 0.15
+    drift_max_A: float = 0.0
     noise_std_A: float = 0.05
-    noise_max_A: float = 0.15
+    noise_max_A: float = 0.1
     resolution_A: float = 0.001
 
     def __post_init__(self) -> None:

@@ -7,7 +7,8 @@ chamber). Each sample's current is held over the step that ends at its time stam
 own, irregular steps). A cell-level file drives the pack at equal I/Q (pack current = cell
 current x pack capacity / cell capacity) and the pack voltage is compared per cell (/ n_series);
 a pack-level file is compared as it is. Reports the voltage RMSE and max |error| and the
-temperature RMSE and max |error|, and draws measured vs model voltage and temperature.
+temperature RMSE and max |error| (from the second row on: the first is the starting state),
+and draws measured vs model voltage and temperature.
 
   soc-hil validate-plant --data ../shared/data/lg_hg2/drive_cycles/25degC/551_US06_processed.csv
   soc-hil validate-plant --data FILE --json --figure us06.png
@@ -46,9 +47,8 @@ def validate_plant(ds: Dataset, params=None, ambient_C: float | None = None) -> 
     v_model = np.empty(n)
     t_model = np.empty(n)
     soc_model = np.empty(n)
-    # row 0 is the starting state: the model's own terminal voltage under the first current
-    ocv, r0 = pack.open_circuit_voltage_V, pack._lk[1]
-    v_model[0], t_model[0], soc_model[0] = ocv - r0 * ds.current_A[0] * scale_I, t0, soc0
+    # row 0 is the starting state, at rest: the model's open-circuit voltage
+    v_model[0], t_model[0], soc_model[0] = pack.open_circuit_voltage_V, t0, soc0
     cur = (ds.current_A * scale_I).tolist()
     steps = np.diff(ds.time_s).tolist()
     advance = pack._advance  # inputs are checked finite by the reader; steps > 0 likewise
@@ -56,8 +56,9 @@ def validate_plant(ds: Dataset, params=None, ambient_C: float | None = None) -> 
         v, s, temp, _vrc, _f = advance(cur[k], steps[k - 1])
         v_model[k], soc_model[k], t_model[k] = v, s, temp
     v_model *= scale_V
-    dv = v_model - ds.voltage_V
-    dt = t_model - ds.temperature_C
+    # scored from row 1: row 0 is the starting state, before the model has stepped
+    dv = (v_model - ds.voltage_V)[1:]
+    dt = (t_model - ds.temperature_C)[1:]
     return {
         "data": ds.name,
         "level": ds.level,
@@ -138,6 +139,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="where to draw measured vs model (default: <data>_plant.png in "
         "the current folder; needs matplotlib)",
     )
+    parser.add_argument(
+        "--thermal",
+        choices=("identified", "paper"),
+        default="identified",
+        help="thermal model: identified from the measured cell (default) or "
+        "the paper's Table 1 (279 K/W, 2000 s)",
+    )
     parser.add_argument("--no-figure", action="store_true", help="no figure")
     parser.add_argument(
         "--json",
@@ -157,7 +165,9 @@ def run(args: argparse.Namespace) -> int:
         ds = load_csv(args.data)
     except ValueError as exc:
         raise UserError(f"bad --data: {exc}") from None
-    res = validate_plant(ds, ambient_C=args.ambient_C)
+    from nodes.plant.pack import default_pack_params
+
+    res = validate_plant(ds, default_pack_params(thermal=args.thermal), ambient_C=args.ambient_C)
     series = res.pop("series")
     if not args.no_figure:
         path = args.figure or Path(f"{Path(args.data).stem}_plant.png")
