@@ -3,7 +3,9 @@
 - ``step_per_s``: ``PackModel.step(current_A, dt_s)`` called per sample (the plant peer's path);
 - ``simulate_per_s``: ``PackModel.simulate(current_A, dt_s)`` over a whole series;
 - ``closed_loop_per_s``: the dataset loop (energy management + BMS limits + pack step);
-- ``generate_s``: ``soc-hil datasets`` for all three datasets incl. CSV writing (target < 5 s).
+- ``generate_s``: ``soc-hil datasets`` for all three datasets incl. CSV writing (target < 5 s);
+- ``validate_s``: ``soc-hil validate-plant`` on an 8,000-sample measured-like cell file, reading
+  the CSV included, no figure (target < 2 s).
 
 Best of ``--repeat`` runs each. Usage: ``python bench/bench_plant.py [--samples N] [--json]``.
 """
@@ -30,6 +32,30 @@ def best_of(repeat: int, fn) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
+
+
+def _validate_8000() -> None:
+    """Write an 8,000-sample cell file in the measured LG HG2 layout and validate the plant."""
+    from nodes.dataset import load_csv
+    from nodes.plant.validate import validate_plant
+
+    rng = np.random.default_rng(1)
+    n = 8000
+    t = np.cumsum(rng.uniform(0.5, 1.1, n)) - 0.5
+    i = -np.clip(np.cumsum(rng.normal(0, 0.3, n)), -8, 8)  # the files: discharge < 0
+    soc = np.clip(1.0 + np.cumsum(i * np.gradient(t)) / (3600 * 2.78), 0, 1)
+    rows = [
+        "Timestamp,Time [min],Time [s],Voltage [V],Current [A],Temperature [degC],"
+        "Capacity [Ah],Time_diff,Cumulative_Capacity_Ah,SOC [-],Rounded_Time"
+    ]
+    rows += [
+        f"x,{tk / 60:.6f},{tk:.3f},{3.3 + 0.8 * sk:.5f},{ik:.5f},24.0,0,0,0,{sk:.9f},0"
+        for tk, ik, sk in zip(t.tolist(), i.tolist(), soc.tolist(), strict=True)
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "cycle.csv"
+        path.write_text("\n".join(rows) + "\n")
+        validate_plant(load_csv(path))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         t_gen = best_of(args.repeat, lambda: generate(Path(tmp), seed=0, progress=False))
     total = sum(simulate_profile(PROFILES[n], 0)["time_s"].size for n in DATASET_NAMES)
+    t_val = best_of(args.repeat, _validate_8000)
     out = {
         "samples": args.samples,
         "step_per_s": args.samples / t_step,
@@ -69,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
         "generate_s": t_gen,
         "generate_samples": total,
         "generate_target_s": 5.0,
+        "validate_s": t_val,
+        "validate_target_s": 2.0,
     }
     if args.json:
         print(json.dumps(out))
@@ -84,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"generate 3 datasets : {t_gen:.2f} s for {total:,} samples "
             f"(target < 5 s: {'ok' if t_gen < 5 else 'MISSED'})"
+        )
+        print(
+            f"validate-plant      : {t_val:.2f} s for 8,000 samples "
+            f"(target < 2 s: {'ok' if t_val < 2 else 'MISSED'})"
         )
     return 0
 
