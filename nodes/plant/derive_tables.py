@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.plant.cell_model import GAS_CONSTANT_J_PER_MOL_K, KELVIN
+
 log = logging.getLogger(__name__)
 
-GAS_CONSTANT_J_PER_MOL_K = 8.314462618
-KELVIN = 273.15
 #: folder name -> temperature [degC]
 TEMPERATURE_DIRS = {
     "n20degC": -20.0,

@@ -45,18 +45,11 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares, lsq_linear
 
-from nodes.plant.cell_model import CellModel
+from nodes.plant.cell_model import GAS_CONSTANT_J_PER_MOL_K as R_GAS
+from nodes.plant.cell_model import KELVIN, CellModel
+from nodes.plant.derive_tables import CITATION
+from nodes.plant.derive_tables import TEMPERATURE_DIRS as TEMPS
 
-R_GAS = 8.314462618
-KELVIN = 273.15
-TEMPS = {
-    "n20degC": -20.0,
-    "n10degC": -10.0,
-    "0degC": 0.0,
-    "10degC": 10.0,
-    "25degC": 25.0,
-    "40degC": 40.0,
-}
 SOC_GRID = np.round(np.linspace(0.0, 1.0, 21), 10)
 OCV_GRID = np.round(np.linspace(0.0, 1.0, 101), 10)
 FIT_CYCLES = {25.0: ["551_UDDS", "551_LA92", "551_Mixed1"], 10.0: ["576_UDDS", "576_HWFET"]}
@@ -439,7 +432,7 @@ def drive_runs(data, temp, stems, ocv, caps, temps, ea):
 def to_params(temps, ocv, caps, ea, per_t, struct, thermal):
     st = STRUCTS[struct]
     p = {
-        "source": "Kollmeyer et al., LG 18650HG2 data, Mendeley Data doi:10.17632/cp3473x7xv.3",
+        "source": CITATION,
         "structure": struct,
         "n_rc": st["n_rc"],
         "current_sign": "positive = discharge",
