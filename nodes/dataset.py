@@ -35,6 +35,7 @@ __all__ = [
     "REQUIRED_COLUMNS",
     "Dataset",
     "load_csv",
+    "require_pack_level",
     "sample_dt_s",
     "sample_period_s",
     "write_csv",
@@ -188,3 +189,15 @@ def _load_lg_hg2(path: Path, header: list[str]) -> Dataset:
     return Dataset(
         path.stem, t, current, current.copy(), v, temp, np.clip(soc, 0.0, 1.0), level="cell"
     )
+
+
+def require_pack_level(ds: Dataset, what: str) -> Dataset:
+    """``ds`` if it is pack level; ``ValueError`` naming the file otherwise (a cell-level file
+    fed to the 48 V pack's models or rig would give a silently wrong answer)."""
+    if ds.level != "pack":
+        raise ValueError(
+            f"{ds.name} is a {ds.level}-level measured file, and {what} works at the level of "
+            "the 48 V pack (its models and its plant); compare the plant with it by "
+            "soc-hil validate-plant"
+        )
+    return ds

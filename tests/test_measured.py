@@ -111,3 +111,17 @@ def test_every_shipped_measured_cycle_reads():
         ds = load_csv(path)
         assert ds.level == "cell" and ds.n > 3000, path
         assert ds.soc.min() >= 0.0 and ds.soc.max() <= 1.0
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["evaluate", "--model", "layout2"],
+        ["plant", "--pace", "lockstep"],
+        ["train", "--layout", "2", "--out", "never.json"],
+    ],
+)
+def test_pack_level_commands_refuse_a_cell_level_file(command, capsys):
+    assert main([*command, "--data", str(EXCERPT)]) == 2
+    err = capsys.readouterr().err
+    assert "cell-level measured file" in err and "validate-plant" in err

@@ -200,7 +200,7 @@ def train_command(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from nodes.dataset import load_csv
+    from nodes.dataset import load_csv, require_pack_level
     from nodes.estimator.artifact import save_model
     from nodes.estimator.narx import layout_architecture
     from training.train import Record, TrainConfig, file_sha256, train_narx
@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
         )
     torch.set_num_threads(args.threads)
     try:
-        ds = load_csv(args.data)
+        ds = require_pack_level(load_csv(args.data), "soc-hil train")
     except ValueError as exc:
         raise UserError(f"bad --data: {exc}") from None
     arch = layout_architecture(args.layout, hidden=args.hidden, temperature=not args.no_temperature)

@@ -56,11 +56,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nodes.dataset import load_csv
+    from nodes.dataset import load_csv, require_pack_level
     from nodes.evaluator.offline import evaluate
 
     try:
-        ds = load_csv(args.data)
+        ds = require_pack_level(load_csv(args.data), "soc-hil evaluate")
     except ValueError as exc:
         raise UserError(f"bad --data: {exc}") from None
     try:

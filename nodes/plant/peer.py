@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from codec.messages import Decoder, Estimate, Measurement, Reference, RunControl, encode
 from nodes.argtypes import existing_file, fraction, int_at_least, pace, positive_float
-from nodes.dataset import Dataset, load_csv
+from nodes.dataset import Dataset, load_csv, require_pack_level
 from nodes.errors import UserError
 from nodes.runtime import (
     CpuLatencyQos,
@@ -57,8 +57,9 @@ def wire_name(text: str) -> str:
 
 
 def run_from_csv(path: str | Path, limit: int | None = None) -> Dataset:
-    """A dataset CSV (see `nodes.dataset`) as a run; `limit` keeps its first samples."""
-    return load_csv(path).head(limit)
+    """A pack-level dataset CSV (see `nodes.dataset`) as a run; `limit` keeps its first
+    samples. ``ValueError`` for a cell-level measured file."""
+    return require_pack_level(load_csv(path), "soc-hil plant").head(limit)
 
 
 @dataclass
