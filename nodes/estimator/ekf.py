@@ -21,6 +21,7 @@ import json
 import math
 from bisect import bisect_right
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -56,7 +57,7 @@ class EkfCellParams:
         out_ocv, out_r = [], {"r0": [], "r1": [], "tau": []}
         inv = 1.0 / (temps + KELVIN)
         for t in np.asarray(temp_C, float):
-            out_ocv.append([np.interp(t, temps, rows[:, j]) for j in range(soc.size)])
+            out_ocv.append(_interp_rows(t, temps, rows))
             x = 1.0 / (t + KELVIN)
             edge = 0 if t < temps[0] else -1 if t > temps[-1] else None
             for key, vals in (("r0", self.r0_ohm), ("r1", self.r1_ohm)):
@@ -72,6 +73,28 @@ class EkfCellParams:
             np.asarray(out_ocv),
             *(np.broadcast_to(np.asarray(out_r[k])[:, None], shape) for k in ("r0", "r1", "tau")),
         )
+
+
+def _interp_rows(x: float, xp: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``np.interp(x, xp, rows[:, j])`` for every column j at once (the same arithmetic)."""
+    if x <= xp[0]:
+        return rows[0].copy()
+    if x >= xp[-1]:
+        return rows[-1].copy()
+    j = int(np.searchsorted(xp, x, side="right")) - 1
+    slope = (rows[j + 1] - rows[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + rows[j]
+
+
+@lru_cache(maxsize=8)
+def _grid(params: EkfCellParams) -> _Grid:
+    """The look-up grid of ``params``, built once (read-only, shared by all estimators)."""
+    return _Grid(params)
+
+
+@lru_cache(maxsize=1)
+def _shipped_params() -> EkfCellParams:
+    return load_ekf_params()
 
 
 def load_ekf_params(path=None) -> EkfCellParams:
@@ -160,7 +183,7 @@ class EkfEstimator:
         voltage_noise_V: float = 0.05,
         initial_soc_std: float = 0.1,
     ) -> None:
-        params = params or load_ekf_params()
+        params = params or _shipped_params()
         for key, val in (
             ("current_noise_A", current_noise_A),
             ("voltage_noise_V", voltage_noise_V),
@@ -169,7 +192,7 @@ class EkfEstimator:
             if not (math.isfinite(val) and val > 0):
                 raise ValueError(f"{key} must be a positive number, got {val!r}")
         self.params = params
-        self._grid = _Grid(params)
+        self._grid = _grid(params)
         self._q_As = 3600.0 * float(params.capacity_Ah)
         self._sig_i = float(current_noise_A)
         self._r = float(voltage_noise_V) ** 2
