@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -117,10 +117,8 @@ class SummaryRow:
 
     def with_metrics(self, metrics: dict, **changes) -> SummaryRow:
         """A copy with the SOC metrics of ``nodes.metrics.soc_metrics`` (and other changes)."""
-        keep = {f.name: getattr(self, f.name) for f in fields(self)}
-        keep.update({k: metrics[k] for k in ("mspe", "mape", "rmse", "mae", "samples")})
-        keep.update(changes)
-        return SummaryRow(**keep)
+        picked = {k: metrics[k] for k in ("mspe", "mape", "rmse", "mae", "samples")}
+        return replace(self, **{**picked, **changes})
 
 
 def load_summary(run_dir: Path) -> tuple[dict, list[SummaryRow]]:

@@ -47,7 +47,7 @@ from scipy.optimize import least_squares, lsq_linear
 
 from nodes.plant.cell_model import GAS_CONSTANT_J_PER_MOL_K as R_GAS
 from nodes.plant.cell_model import KELVIN, CellModel
-from nodes.plant.derive_tables import CITATION
+from nodes.plant.derive_tables import CITATION, fit_arrhenius
 from nodes.plant.derive_tables import TEMPERATURE_DIRS as TEMPS
 
 SOC_GRID = np.round(np.linspace(0.0, 1.0, 21), 10)
@@ -405,8 +405,7 @@ def characterise(data: Path):
         cap_temps.append(round(float(np.median(c20["T"][c20["i"] > 0.05])), 2))
         hppcs[temp] = hppc_run(h, q)
         r0s.append(hppc_r0(hppcs[temp]))
-    x = 1.0 / (np.asarray(temps) + KELVIN)
-    ea = float(np.polyfit(x, np.log(r0s), 1)[0] * R_GAS)
+    ea, _ = fit_arrhenius(np.asarray(temps), np.asarray(r0s))
     return temps, Ocv(temps, ocvs), caps, hppcs, ea, cap_temps
 
 
