@@ -298,8 +298,12 @@ class PackModel:
     @property
     def open_circuit_voltage_V(self) -> float:
         """OCV plus hysteresis voltage of the present state [V] (the terminal voltage at rest)."""
+        return self._ns * self._rest_cell_V()
+
+    def _rest_cell_V(self) -> float:
+        """Cell OCV plus hysteresis of the present state [V], from the cached look-up."""
         st, lk = self._state, self._lk
-        return self._ns * (self._cell.ocv(st[0], st[5]) + self._cell.hysteresis_V(st, lk))
+        return self._cell._ocv_at(st[0], lk[9], lk[10]) + self._cell.hysteresis_V(st, lk)
 
     def current_limits_A(self, dt_s: float, margin_V: float = 0.0) -> tuple[float, float]:
         """(most negative, most positive) pack current [A] keeping the terminal voltage of the
@@ -315,8 +319,7 @@ class PackModel:
             + (r1 * (1.0 - a1) if cell.n_rc >= 1 else 0.0)
             + (r2 * (1.0 - a2) if cell.n_rc >= 2 else 0.0)
         )
-        ocv = cell._ocv_at(st[0], lk[9], lk[10])  # at the state's temperature segment
-        base = ocv + cell.hysteresis_V(st, lk) - st[1] * a1 - st[2] * a2
+        base = self._rest_cell_V() - st[1] * a1 - st[2] * a2
         lo_V = self._v_lo / self._ns + margin_V
         hi_V = self._v_hi / self._ns - margin_V
         return (base - hi_V) / r / self._i_scale, (base - lo_V) / r / self._i_scale
