@@ -57,6 +57,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nodes.dataset import load_csv, require_pack_level
+    from nodes.estimator import make_estimator
     from nodes.evaluator.offline import evaluate
 
     try:
@@ -64,9 +65,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"bad --data: {exc}") from None
     try:
-        res = evaluate(args.model, ds, args.initial_soc, args.tolerance)
+        est = make_estimator(args.model)
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model {args.model!r}: {exc}") from None
+    # anything raised from here on is not the user's mistake
+    res = evaluate(est, ds, args.initial_soc, args.tolerance)
     res["data"] = str(args.data)
     if args.json:
         print(json.dumps(res))

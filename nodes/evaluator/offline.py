@@ -11,23 +11,24 @@ from __future__ import annotations
 import math
 
 from nodes.dataset import Dataset
-from nodes.estimator import make_estimator, run_offline
+from nodes.estimator import Estimator, make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
 from nodes.metrics import recovery_time_s, soc_metrics
 
 __all__ = ["evaluate", "estimate_series"]
 
 
-def estimate_series(spec: str, ds: Dataset, initial_soc: float | None = None):
-    """(estimator, SOC estimates of shape (n,)) of estimator ``spec`` run over ``ds``."""
-    est = make_estimator(spec)
+def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | None = None):
+    """(estimator, SOC estimates of shape (n,)) of estimator ``spec`` (a spec for
+    ``make_estimator``, or an estimator) run over ``ds``."""
+    est = make_estimator(spec) if isinstance(spec, str) else spec
     soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
     soc = run_offline(est, ds.current_A, ds.voltage_V, ds.temperature_C, ds.time_s, soc0)
     return est, soc
 
 
 def evaluate(
-    spec: str, ds: Dataset, initial_soc: float | None = None, tolerance: float = 0.02
+    spec: str | Estimator, ds: Dataset, initial_soc: float | None = None, tolerance: float = 0.02
 ) -> dict:
     """Metrics of estimator ``spec`` over ``ds``, started from ``initial_soc`` (default: the
     first reference SOC). Keys: mspe, mape, rmse, mae, samples, model, model_id, data,
