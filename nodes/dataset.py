@@ -114,10 +114,6 @@ class Dataset:
         cols = {c: getattr(self, c)[sl] for c in REQUIRED_COLUMNS}
         return replace(self, **cols, extra={k: v[sl] for k, v in self.extra.items()})
 
-    def columns(self) -> dict[str, np.ndarray]:
-        """Every column by name (the required ones and ``extra``)."""
-        return {**{c: getattr(self, c) for c in REQUIRED_COLUMNS}, **self.extra}
-
 
 def write_csv(path: Path, columns: dict[str, np.ndarray]) -> Path:
     """Write the dataset columns (:data:`COLUMNS`) as CSV with a header row."""

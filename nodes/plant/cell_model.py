@@ -103,7 +103,6 @@ class CellModel:
                 raise ValueError(f"cell model: {name} must be uniform and increasing")
         if len(tg) < 2 or np.any(np.diff(tg) <= 0):
             raise ValueError("cell model: temperature_grid_C must be increasing (>= 2 points)")
-        self.params = params
         self.use_rc, self.use_hysteresis = bool(use_rc), bool(use_hysteresis)
         self.tg, self.sg, self.og = tg, sg, og
         self.inv_tk = [1.0 / (t + KELVIN) for t in tg]
