@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar
 
 import msgpack
@@ -53,6 +53,8 @@ TIME_RANGE_S = (0.0, 1e9)
 COMPUTE_RANGE_US = (0.0, 3.6e9)
 SAMPLE_PERIOD_RANGE_S = (1e-6, 3600.0)
 RUN_EVENTS = ("start", "end")
+#: the level of a run's data: one measured cell or the 48 V pack
+RUN_LEVELS = ("pack", "cell")
 
 
 class DecodeError(ValueError):
@@ -129,6 +131,7 @@ _CHECKS = {
     "run_id": _string(1),
     "dataset": _string(0),
     "event": _string(1, RUN_EVENTS),
+    "level": _string(1, RUN_LEVELS),
 }
 
 
@@ -182,6 +185,7 @@ class RunControl:
     samples: int  # samples in the run (announced at start; sent at end)
     sample_period_s: float
     initial_soc: float  # the BMS's stored SOC at power-up: what the estimator starts from
+    level: str = "pack"  # "pack" | "cell": what the run's currents and voltages are of
 
 
 Message = Measurement | Reference | Estimate | RunControl
@@ -202,10 +206,17 @@ def _soc_check(cls: type):
     return _number(lo, hi)
 
 
-#: per type: tuple of (field name, checker); defaults are taken from the dataclass
-_SCHEMAS: dict[type, tuple[tuple[str, Any], ...]] = {
+_MISSING = object()
+#: per type: tuple of (field name, checker, default); a field added after schema version 1
+#: has a default, which a message without it takes
+_SCHEMAS: dict[type, tuple[tuple[str, Any, Any], ...]] = {
     cls: tuple(
-        (f.name, _soc_check(cls) if f.name == "soc" else _CHECKS[f.name]) for f in fields(cls)
+        (
+            f.name,
+            _soc_check(cls) if f.name == "soc" else _CHECKS[f.name],
+            _MISSING if f.default is MISSING else f.default,
+        )
+        for f in fields(cls)
     )
     for cls in MESSAGE_TYPES.values()
 }
@@ -213,16 +224,18 @@ _SCHEMAS: dict[type, tuple[tuple[str, Any], ...]] = {
 
 def _validate(cls: type, get, what: str) -> list[Any]:
     values = []
-    for name, check in _SCHEMAS[cls]:
+    for name, check, default in _SCHEMAS[cls]:
         try:
             raw = get(name)
         except KeyError:
-            raise DecodeError(f"missing field `{name}` in {what} message") from None
+            if default is _MISSING:
+                raise DecodeError(f"missing field `{name}` in {what} message") from None
+            raw = default
         values.append(check(name, raw))
     return values
 
 
-_STR_FIELDS = frozenset({"model", "run_id", "dataset", "event"})
+_STR_FIELDS = frozenset({"model", "run_id", "dataset", "event", "level"})
 _UINT_FIELDS = frozenset({"seq", "samples"})
 
 

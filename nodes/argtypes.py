@@ -13,6 +13,7 @@ from pathlib import Path
 
 __all__ = [
     "existing_file",
+    "finite_float",
     "fraction",
     "int_at_least",
     "pace",
@@ -30,6 +31,11 @@ def _number(text: str, kind: type) -> float | int:
     if kind is float and not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
     return value
+
+
+def finite_float(text: str) -> float:
+    """Any finite number."""
+    return float(_number(text, float))
 
 
 def positive_float(text: str) -> float:

@@ -8,10 +8,17 @@ lets the evaluator rerun the same estimators offline, and prints the paper's Tab
 ./recordings/<run>/summary.json (8 rows: 2 layouts x 2 datasets x sim/hil), the rerun
 recordings, report.md and figures (with matplotlib); peer logs go to ./recordings/<run>/logs/.
 
+Measured files run the same way, at cell level: --datasets names files of --data-dir (NAME.csv,
+or the one NAME*.csv below it), e.g. the LG HG2 drive cycles with a cell-level model. Every
+estimator must be of the files' level (checked before anything starts; --scale-to moves the
+files by the I/Q rule); the current-sensor flags go to the plants.
+
 Examples:
   soc-hil demo
   soc-hil demo --transport udp
   soc-hil demo --pace 50x --layouts layout2 --datasets test_b
+  soc-hil demo --data-dir ../shared/data/lg_hg2 --datasets 551_US06 567_US06 \
+      --layouts lg_hg2_layout2 --current-offset-A 0.03
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from pathlib import Path
 
 from nodes import paths
 from nodes.argtypes import int_at_least, pace
+from nodes.datainput import add_data_args, read_data
 from nodes.errors import UserError
 from nodes.evaluator.report import text_table5, write_report
 from nodes.evaluator.summary import load_summary, write_summary
@@ -38,11 +46,26 @@ DATASETS = ("test_a", "test_b")
 LAYOUTS = ("layout1", "layout2")
 
 
+def find_dataset(data_dir: Path, name: str) -> Path:
+    """``data_dir/NAME.csv``, else the one ``NAME*.csv`` anywhere below ``data_dir`` (measured
+    files such as ``drive_cycles/25degC/551_US06_processed.csv``); the first path if neither."""
+    direct = data_dir / f"{name}.csv"
+    if direct.exists() or not data_dir.is_dir():
+        return direct
+    hits = sorted(data_dir.rglob(f"{name}*.csv"))
+    if len(hits) > 1:
+        raise UserError(
+            f"bad --datasets entry {name!r}: {len(hits)} files match in {data_dir} "
+            f"({', '.join(str(h.relative_to(data_dir)) for h in hits[:4])}); name one"
+        )
+    return hits[0] if hits else direct
+
+
 def ensure_datasets(data_dir: Path, names: tuple[str, ...], seed: int) -> dict[str, Path]:
     """Paths of the named datasets, generated with `seed` if any is missing."""
     from nodes.plant.datasets import DATASET_NAMES, generate
 
-    files = {n: data_dir / f"{n}.csv" for n in names}
+    files = {n: find_dataset(data_dir, n) for n in names}
     missing = [n for n, p in files.items() if not p.exists()]
     unknown = [n for n in missing if n not in DATASET_NAMES]
     if unknown:
@@ -83,7 +106,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--data-dir",
         default=None,
         metavar="DIR",
-        help="where test_a.csv / test_b.csv are (generated if missing; default: ./data)",
+        help="where test_a.csv / test_b.csv are (generated if missing; default: ./data), or "
+        "a folder of measured files",
     )
     parser.add_argument("--seed", type=int_at_least(0), default=0, help="dataset seed if generated")
     parser.add_argument(
@@ -94,14 +118,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=list(LAYOUTS),
         metavar="MODEL",
-        help="estimators to run (default: layout1 layout2; also coulomb, ekf, or artifact paths)",
+        help="estimators to run (default: layout1 layout2; also lg_hg2_layout1, lg_hg2_layout2, "
+        "coulomb, ekf, or artifact paths)",
     )
     parser.add_argument(
         "--datasets",
         nargs="+",
         default=list(DATASETS),
         metavar="NAME",
-        help="datasets of --data-dir to run (default: test_a test_b)",
+        help="datasets of --data-dir to run (default: test_a test_b; measured: e.g. 551_US06)",
     )
     parser.add_argument(
         "--limit",
@@ -117,6 +142,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run the peers with --low-latency (PM QoS; needs root)",
     )
+    add_data_args(parser)
+
+
+def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:
+    """The plants' data flags, after checking that every file can be read and every estimator
+    runs at its level (``UserError`` naming the file or the model otherwise)."""
+    from nodes.estimator import make_estimator
+
+    for path in files.values():
+        ds = read_data(args, "soc-hil demo", path=path, flag="--datasets")
+        for spec in args.layouts:
+            try:
+                est = make_estimator(spec, level=ds.level)
+            except (ValueError, FileNotFoundError) as exc:
+                raise UserError(f"bad --layouts {spec!r}: {exc}") from None
+            if est.level != ds.level:
+                read_data(args, f"model {est.model_id}", est.level, path=path, flag="--datasets")
+    flags = []
+    if args.current_sign:
+        flags += ["--current-sign", args.current_sign]
+    if args.scale_to:
+        flags += ["--scale-to", args.scale_to, "--cell-capacity-Ah", repr(args.cell_capacity_Ah)]
+    if args.current_offset_A:
+        flags += ["--current-offset-A", repr(args.current_offset_A)]
+    if args.current_gain != 1.0:
+        flags += ["--current-gain", repr(args.current_gain)]
+    return flags
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         if "/" in name or not name:
             raise UserError(f"bad --datasets entry {name!r}: a dataset name like test_a")
     files = ensure_datasets(data_dir, tuple(args.datasets), args.seed)
+    data_flags = check_levels(args, files)
     out_dir = Path(args.out) if args.out else paths.new_run_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     logs = out_dir / "logs"
@@ -160,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
                         str(run_pace),
                         "--stats-json",
                         str(stats_path),
+                        *data_flags,
                         *low,
                         *rig.args("plant"),
                     ]

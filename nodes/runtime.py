@@ -74,16 +74,19 @@ class Pace:
 
 
 class Pacer:
-    """Deadline scheduler: sample k is due at t0 + k * period / speedup (no drift accumulates)."""
+    """Deadline scheduler honouring a run's time stamps: sample k is due at
+    ``t0 + (time_s[k] − time_s[0]) / speedup`` (measured files keep their irregular steps; no
+    drift accumulates)."""
 
-    def __init__(self, sample_period_s: float, pace: Pace) -> None:
-        self._step_s = 0.0 if pace.lockstep else sample_period_s / pace.speedup
+    def __init__(self, time_s, pace: Pace) -> None:
+        t = [float(x) for x in time_s]
+        self._due = [] if pace.lockstep else [(x - t[0]) / pace.speedup for x in t]
         self._t0 = time.perf_counter()
 
     def wait_until(self, k: int, stop: StopFlag) -> None:
-        if self._step_s <= 0.0:
+        if not self._due:
             return
-        delay = self._t0 + k * self._step_s - time.perf_counter()
+        delay = self._t0 + self._due[k] - time.perf_counter()
         if delay > 0:
             stop.wait(delay)
 

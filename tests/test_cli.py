@@ -66,7 +66,7 @@ def test_a_bad_dataset_file_is_a_user_error(tmp_path, capsys):
     bad.write_text("time_s,current_A,voltage_V\n0.1,1,50\n")
     assert cli.main(["evaluate", "--model", "coulomb", "--data", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert "missing column(s) current_true_A" in err and "Traceback" not in err
+    assert "misses column(s) current_true_A" in err and "Traceback" not in err
     assert cli.main(["evaluate", "--model", "layout9", "--data", str(bad)]) == 2
 
 

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,3 +154,66 @@ def test_bad_arguments_give_one_line_errors(args, needle):
     assert "Traceback" not in proc.stderr
     last = proc.stderr.strip().splitlines()[-1]  # the error is the last line, after any usage
     assert last.startswith(f"soc-hil {args[0]}: error: ") and needle in last, proc.stderr
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize(("transport", "run_pace"), [("zenoh", "lockstep"), ("udp", "20x")])
+def test_demo_runs_a_measured_cell_file_at_cell_level(tmp_path, transport, run_pace):
+    """The measured excerpt through three processes with the shipped cell model: lockstep and
+    paced at the file's own (irregular) time stamps; HIL equals the simulation."""
+    excerpt_dir = Path(__file__).parent / "data"
+    out = tmp_path / "run"
+    args = ["demo", "--transport", transport, "--pace", run_pace, "--data-dir", str(excerpt_dir)]
+    args += ["--datasets", "lg_hg2_551_US06", "--layouts", "lg_hg2_layout2", "coulomb"]
+    args += ["--out", str(out), "--current-offset-A", "0.03"]
+    if run_pace != "lockstep":
+        args += ["--limit", "120"]  # ~120 s of the file at 20x: 6 s
+    t0 = time.perf_counter()
+    proc = soc_hil(*args)
+    wall_s = time.perf_counter() - t0
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((out / "summary.json").read_text())["runs"]
+    n = 600 if run_pace == "lockstep" else 120
+    assert {(r["layout"], r["mode"]) for r in rows} == {
+        (m, mode) for m in ("layout2", "coulomb") for mode in ("sim", "hil")
+    }
+    for r in rows:
+        assert r["level"] == "cell" and r["dataset"] == "lg_hg2_551_US06_excerpt"
+        assert r["samples"] == n
+        if r["mode"] == "hil":
+            assert (r["received"], r["lost"]) == (n, 0)
+            assert r["identical_to_sim"] is True
+    if run_pace != "lockstep":
+        # paced at the time stamps: 120 samples span ~119 s of the file, 6 s at 20x per run
+        ds = load_csv(excerpt_dir / "lg_hg2_551_US06_excerpt.csv")
+        assert wall_s > 2 * (ds.time_s[n - 1] - ds.time_s[0]) / 20
+    # the estimator saw the offset: the coulomb HIL row drifts from the clean simulation
+    ds = load_csv(excerpt_dir / "lg_hg2_551_US06_excerpt.csv").head(n)
+    clean = run_offline(
+        make_estimator("coulomb", level="cell"),
+        ds.current_A,
+        ds.voltage_V,
+        ds.temperature_C,
+        ds.time_s,
+        1.0,
+    )
+    seq, _t, hil = read_columns(out / "coulomb_lg_hg2_551_US06_excerpt.rrd")["soc/hil"]
+    assert np.all(hil[1:] < clean[seq[1:]])  # +30 mA: more discharge read than flowed
+
+
+def test_demo_refuses_a_model_of_the_other_level_before_starting(tmp_path):
+    proc = soc_hil(
+        "demo",
+        "--data-dir",
+        str(Path(__file__).parent / "data"),
+        "--datasets",
+        "lg_hg2_551_US06",
+        "--layouts",
+        "layout2",
+        "--out",
+        str(tmp_path / "run"),
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "cell-level file" in proc.stderr and "--scale-to pack" in proc.stderr
+    assert not (tmp_path / "run").exists()

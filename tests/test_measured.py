@@ -62,10 +62,12 @@ def test_bad_measured_files_are_clear_errors(tmp_path, change, message):
 def test_a_file_of_neither_format_names_what_is_missing(tmp_path, capsys):
     p = tmp_path / "x.csv"
     p.write_text("Time [s],Voltage [V]\n0,4.1\n1,4.0\n")
-    with pytest.raises(ValueError, match=r"neither a dataset CSV .* nor a measured LG HG2 file"):
+    with pytest.raises(
+        ValueError, match=r"misses current \[A\], temperature \[degC\] \(units in brackets"
+    ):
         load_csv(p)
     assert main(["validate-plant", "--data", str(p), "--no-figure"]) == 2
-    assert "Current [A]" in capsys.readouterr().err
+    assert "current [A]" in capsys.readouterr().err
 
 
 def test_validate_plant_reports_the_errors_it_is_asked_for(tmp_path, capsys):
@@ -113,15 +115,7 @@ def test_every_shipped_measured_cycle_reads():
         assert ds.soc.min() >= 0.0 and ds.soc.max() <= 1.0
 
 
-@pytest.mark.parametrize(
-    "command",
-    [
-        ["evaluate", "--model", "layout2"],
-        ["plant", "--pace", "lockstep"],
-        ["train", "--layout", "2", "--out", "never.json"],
-    ],
-)
-def test_pack_level_commands_refuse_a_cell_level_file(command, capsys):
-    assert main([*command, "--data", str(EXCERPT)]) == 2
+def test_a_pack_model_refuses_a_cell_level_file(capsys):
+    assert main(["evaluate", "--model", "layout2", "--data", str(EXCERPT)]) == 2
     err = capsys.readouterr().err
-    assert "cell-level measured file" in err and "validate-plant" in err
+    assert "is a cell-level file and model layout2" in err and "--scale-to pack" in err

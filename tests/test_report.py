@@ -201,5 +201,5 @@ def test_update_readme_replaces_only_the_block(run_dir: Path, tmp_path: Path) ->
     assert "layout1  test_a" in text and "0123abcd" in text
     assert main(["report", str(run_dir), "--update-readme", str(tmp_path / "none.md")]) == 2
     (tmp_path / "plain.md").write_text("no block here\n")
-    with pytest.raises(ValueError, match="no results block"):
+    with pytest.raises(ValueError, match="no generated block"):
         update_readme(tmp_path / "plain.md", run_dir)

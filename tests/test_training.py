@@ -1,12 +1,14 @@
 """Levenberg–Marquardt trainer, Jacobians (analytic vs torch.func), determinism, train CLI."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
+from nodes import cli  # noqa: E402
 from nodes.estimator.artifact import load_model  # noqa: E402
 from nodes.estimator.narx import layout_architecture  # noqa: E402
 from training.closed_loop import closed_loop, make_windows  # noqa: E402
@@ -432,3 +434,46 @@ def test_recorded_command_has_every_option_that_shapes_the_model():
     assert train_command(p.parse_args(["--layout", "1", "--out", "m.json"])) == (
         "soc-hil train --layout 1 --data train.csv --seed 0"
     )
+
+
+@pytest.mark.timeout(100)
+def test_train_cli_trains_a_cell_model_on_measured_files(tmp_path, capsys):
+    """Two measured files (halves of the excerpt) -> a cell-level, dt-weighted artifact whose
+    coulomb neuron counts with the capacity the reference was counted with."""
+    from nodes.dataset import load_csv
+    from nodes.estimator.artifact import load_model
+    from nodes.estimator.narx import NarxEstimator
+    from nodes.evaluator.offline import estimate_series
+    from training.measured import reference_capacity_Ah
+
+    excerpt = Path(__file__).parent / "data" / "lg_hg2_551_US06_excerpt.csv"
+    lines = excerpt.read_text().splitlines()
+    files = []
+    for k, rows in enumerate((lines[1:301], lines[301:])):
+        p = tmp_path / f"half{k}.csv"
+        p.write_text("\n".join([lines[0], *rows]) + "\n")
+        files.append(p)
+    out = tmp_path / "cell.json"
+    argv = ["train", "--layout", "1", "--data", *map(str, files), "--out", str(out)]
+    argv += ["--synthetic", "0", "--epochs", "5", "--filtered-epochs", "2", "--no-progress"]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    m = load_model(out)
+    assert m.level == "cell" and m.arch.current_input == "dt-weighted"
+    dss = [load_csv(f) for f in files]
+    assert m.trained_on["capacity_Ah"] == pytest.approx(reference_capacity_Ah(dss), abs=1e-5)
+    assert 2.5 < m.trained_on["capacity_Ah"] < 2.9  # the cell's, not the nominal 3 Ah
+    assert "--data half0.csv half1.csv" in m.training["command"]
+    assert [f["file"] for f in m.training["data"]["files"]] == ["half0.csv", "half1.csv"]
+    _, soc = estimate_series(NarxEstimator(m), dss[1])
+    assert np.all(np.isfinite(soc))
+    pack = tmp_path / "pack.csv"
+    pack.write_text(
+        "time [s],current [A],voltage [V],temperature [degC],soc [-]\n"
+        "0,1,51,25,0.5\n1,1,51,25,0.4999\n"
+    )
+    assert (
+        cli.main(["train", "--layout", "1", "--data", str(files[0]), str(pack), "--out", str(out)])
+        == 2
+    )
+    assert "several files train only a cell-level model" in capsys.readouterr().err

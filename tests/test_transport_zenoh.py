@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from codec import Decoder, Estimate, Measurement, Reference, RunControl, encode
 from nodes.transport import (
@@ -46,7 +47,11 @@ def test_bad_payloads_do_not_kill_the_subscriber(zenoh_pair):
     pub = a.publisher("measurement")
     pub.put(b"\xc1 not msgpack")
     pub.put(encode(MESSAGES["estimate"]))  # wrong type on this stream
-    a.session.put(a.key("measurement"), b"\x00" * 2000)  # oversized, bypassing our publisher
+    # oversized, bypassing our publisher; blocking like it, so that a loaded machine does not
+    # drop it under congestion
+    a.session.put(
+        a.key("measurement"), b"\x00" * 2000, congestion_control=zenoh.CongestionControl.BLOCK
+    )
     pub.put(encode(MESSAGES["measurement"]))
     assert got.wait(1)
     c = b.counters("measurement")

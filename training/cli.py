@@ -2,10 +2,15 @@
 
 Reads a dataset CSV (``soc-hil datasets``), trains and writes a model artifact (JSON, readable
 without torch; see nodes/estimator/artifact.py). Deterministic for a given --seed.
-The shipped models are reproduced by:
+The shipped pack models are reproduced by:
 
   soc-hil train --layout 1 --data data/train.csv --out nodes/estimator/models/layout1.json
   soc-hil train --layout 2 --data data/train.csv --out nodes/estimator/models/layout2.json
+
+Measured files of one cell (LG HG2 or generic measured CSV; several of them) train a cell-level
+model (training/measured.py: the structured method, the current dt-weighted, plus --synthetic
+replays of the files' currents through the identified cell model). The shipped cell models come
+from python -m training.lg_hg2 (leave-one-cycle-out selection, then this command).
 
 The artifact records the command that made it, with every option that shaped the model.
 """
@@ -104,8 +109,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data",
         type=Path,
-        default=paths.data_dir() / "train.csv",
-        help="training dataset CSV (default: ./data/train.csv)",
+        nargs="+",
+        default=[paths.data_dir() / "train.csv"],
+        metavar="CSV",
+        help="training dataset CSV (default: ./data/train.csv), or one or more measured files of "
+        "one cell",
+    )
+    parser.add_argument(
+        "--synthetic",
+        type=int_at_least(0),
+        default=None,
+        metavar="N",
+        help="measured files: replays of their currents through the identified cell model that "
+        "the voltage-based SOC is also fitted on (default 10)",
     )
     parser.add_argument("--out", type=Path, required=True, help="artifact to write (.json)")
     parser.add_argument("--seed", type=int_at_least(0), default=0, help="random seed (default 0)")
@@ -171,7 +187,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def train_command(args: argparse.Namespace) -> str:
     """The ``soc-hil train`` command that reproduces the model: every option that shapes it
     (defaults left out; --out, --no-progress and -v do not shape it)."""
-    cmd = f"soc-hil train --layout {args.layout} --data {args.data.name} --seed {args.seed}"
+    names = " ".join(p.name for p in args.data)
+    cmd = f"soc-hil train --layout {args.layout} --data {names} --seed {args.seed}"
+    if args.synthetic is not None:
+        cmd += f" --synthetic {args.synthetic}"
     if args.method != "structured":
         cmd += f" --method {args.method}"
     if args.no_temperature:
@@ -200,20 +219,34 @@ def train_command(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from nodes.dataset import load_csv, require_pack_level
+    from nodes.dataset import load_csv, require_reference
     from nodes.estimator.artifact import save_model
     from nodes.estimator.narx import layout_architecture
+    from training.measured import MeasuredConfig, train_measured
     from training.train import Record, TrainConfig, file_sha256, train_narx
 
-    if not args.data.is_file():
-        raise UserError(
-            f"training data not found: {args.data} (create it with: soc-hil datasets --out data)"
-        )
+    for path in args.data:
+        if not path.is_file():
+            raise UserError(
+                f"training data not found: {path} (create it with: soc-hil datasets --out data)"
+            )
     torch.set_num_threads(args.threads)
-    try:
-        ds = require_pack_level(load_csv(args.data), "soc-hil train")
-    except ValueError as exc:
-        raise UserError(f"bad --data: {exc}") from None
+    dss = []
+    for path in args.data:
+        try:
+            dss.append(require_reference(load_csv(path), "soc-hil train"))
+        except ValueError as exc:
+            raise UserError(f"bad --data: {exc}") from None
+    levels = {d.level for d in dss}
+    cell = levels == {"cell"}
+    if not cell and len(dss) > 1:
+        raise UserError(
+            f"bad --data: {len(dss)} files of level(s) {', '.join(sorted(levels))}: several files "
+            "train only a cell-level model (measured files of one cell)"
+        )
+    if args.synthetic is not None and not cell:
+        raise UserError("bad --synthetic: it applies to measured cell-level files only")
+    ds = dss[0]
     arch = layout_architecture(args.layout, hidden=args.hidden, temperature=not args.no_temperature)
     overrides: dict = {
         "seed": args.seed,
@@ -239,20 +272,36 @@ def run(args: argparse.Namespace) -> int:
         cfg = TrainConfig(**overrides)
     except ValueError as exc:  # TrainConfig names the bad field and value
         raise UserError(str(exc)) from None
-    data_info = {"file": args.data.name, "sha256": file_sha256(args.data), "samples": ds.n}
     t0 = time.perf_counter()
-    model = train_narx(
-        arch,
-        ds.time_s,
-        Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.current_true_A),
-        cfg,
-        data_info,
-    )
+    if cell:
+        data_info = {
+            "files": [
+                {"file": p.name, "sha256": file_sha256(p), "samples": d.n}
+                for p, d in zip(args.data, dss, strict=True)
+            ]
+        }
+        mcfg = MeasuredConfig(**({} if args.synthetic is None else {"synthetic": args.synthetic}))
+        try:
+            model = train_measured(arch, dss, cfg, mcfg, data_info)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        fits = model.training["train_files_closed_loop"].values()
+        fit = {k: max(f[k] for f in fits) for k in ("mape", "mspe")}
+    else:
+        path = args.data[0]
+        data_info = {"file": path.name, "sha256": file_sha256(path), "samples": ds.n}
+        model = train_narx(
+            arch,
+            ds.time_s,
+            Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.current_true_A),
+            cfg,
+            data_info,
+        )
+        fit = model.training["train_record_closed_loop"]
     seconds = time.perf_counter() - t0
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs
     model.training["command"] = train_command(args)
     save_model(model, args.out)
-    fit = model.training["train_record_closed_loop"]
     print(
         json.dumps(
             {

@@ -185,9 +185,9 @@ def _split(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np
 class _Scaled:
     """A record's scaled input series and scaled reference."""
 
-    def __init__(self, arch, model_scaling, current_A, voltage_V, temperature_C, ys):
+    def __init__(self, arch, model_scaling, current_A, voltage_V, temperature_C, ys, dt_s=None):
         x_min, x_max = model_scaling
-        self.xs = scale(input_series(arch, current_A, voltage_V, temperature_C), x_min, x_max)
+        self.xs = scale(input_series(arch, current_A, voltage_V, temperature_C, dt_s), x_min, x_max)
         self.ys = ys
 
 
@@ -352,12 +352,13 @@ def _current_column(arch) -> int:
     return arch.inputs.index("current_A") * len(arch.input_delays) + arch.input_delays.index(0)
 
 
-def coulomb_fit(arch, rec: _Scaled) -> tuple[float, float]:
-    """Least-squares ``(a, b)`` of the scaled SOC step ``y(t) − y(t−1) ≈ a·I(t) + b``."""
-    i_s = rec.xs[1:, arch.inputs.index("current_A")]
-    a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), np.diff(rec.ys), rcond=None)[
-        0
-    ]
+def coulomb_fit(arch, recs: list[_Scaled]) -> tuple[float, float]:
+    """Least-squares ``(a, b)`` of the scaled SOC step ``y(t) − y(t−1) ≈ a·I(t) + b`` over
+    the records ``recs`` (each record's own steps)."""
+    col = arch.inputs.index("current_A")
+    i_s = np.concatenate([r.xs[1:, col] for r in recs])
+    dy = np.concatenate([np.diff(r.ys) for r in recs])
+    a, b = np.linalg.lstsq(np.column_stack([i_s, np.ones(i_s.size)]), dy, rcond=None)[0]
     return float(a), float(b)
 
 
@@ -400,7 +401,10 @@ def _fit_structured(
     rng,
     period: float,
     report: dict,
+    coulomb: tuple[float, float] | None = None,
 ) -> np.ndarray:
+    """Flat θ of the structured network; the coulomb neuron's scaled step ``(a, b)`` is
+    ``coulomb``, or fitted on the first record by :func:`coulomb_fit`."""
     if "current_A" not in arch.inputs or 0 not in arch.input_delays or 1 not in arch.output_delays:
         raise ValueError("the structured method needs current_A at delay 0 and SOC(t-1) fed back")
     if arch.hidden < 2:
@@ -473,7 +477,8 @@ def _fit_structured(
             "train_mse": lm.train_mse,
             "val_mse": lm.val_mse,
         }
-    coulomb = coulomb_fit(arch, recs[0])
+    if coulomb is None:
+        coulomb = coulomb_fit(arch, recs[:1])
     report["coulomb"] = {"a": coulomb[0], "b": coulomb[1], "loop_tau_s": cfg.loop_tau_s}
     return structured_theta(arch, theta_v, k, coulomb, cfg.coulomb_input_gain)
 
@@ -674,14 +679,17 @@ def train_narx(
 
 
 def run_closed_loop(
-    model: NarxModel, current_A, voltage_V, temperature_C, initial_soc: float
+    model: NarxModel, current_A, voltage_V, temperature_C, initial_soc: float, dt_s=None
 ) -> np.ndarray:
-    """Closed-loop SOC over a whole record with the training code path (vectorised inputs).
+    """Closed-loop SOC over a whole record with the training code path (vectorised inputs);
+    ``dt_s`` (n,): each sample's step, for a dt-weighted current.
 
     Equals the numpy runtime (:class:`nodes.estimator.narx.NarxEstimator`) to rounding.
     """
     arch = model.arch
-    xs = scale(input_series(arch, current_A, voltage_V, temperature_C), model.x_min, model.x_max)
+    xs = scale(
+        input_series(arch, current_A, voltage_V, temperature_C, dt_s), model.x_min, model.x_max
+    )
     r_in = arch.n_regressors - len(arch.output_delays)
     x_in = regressors(arch, xs, np.zeros(xs.shape[0]))[:, :r_in]
     depth = max(arch.output_delays)

@@ -20,22 +20,25 @@ SHIPPED = SHIPPED_MODELS
 ESTIMATOR_SPECS = (*SHIPPED, "coulomb", "ekf")
 
 
-def make_estimator(spec: str) -> Estimator:
-    """Build a fresh estimator (call ``reset`` before ``step``).
+def make_estimator(spec: str, level: str = "pack") -> Estimator:
+    """Build a fresh estimator (call ``reset`` before ``step``); it has a ``level`` attribute,
+    "cell" or "pack", the level of the data it runs on.
 
-    ``spec``: ``"coulomb"`` (25 Ah), ``"ekf"``, ``"layout1"``/``"layout2"`` (shipped artifacts)
-    or the path of a NARX artifact (``.json``). Raises ``FileNotFoundError`` for a missing file,
-    ``ValueError`` (``ArtifactError``) for an unknown name or a bad artifact.
+    ``spec``: ``"coulomb"`` (the nominal capacity: 25 Ah pack, 3 Ah cell), ``"ekf"`` (its own
+    parameters, scaled to ``level``), a shipped artifact name (:data:`SHIPPED`) or the path of a
+    NARX artifact (``.json``), whose level is its own (``level`` is then ignored: the caller
+    checks it). Raises ``FileNotFoundError`` for a missing file, ``ValueError``
+    (``ArtifactError``) for an unknown name or a bad artifact.
     """
     spec = str(spec)
     if spec == "coulomb":
         from nodes.estimator.coulomb import CoulombEstimator
 
-        return CoulombEstimator()
+        return CoulombEstimator(level=level)
     if spec == "ekf":
         from nodes.estimator.ekf import EkfEstimator
 
-        return EkfEstimator()
+        return EkfEstimator(level=level)
     from nodes import paths
     from nodes.estimator.artifact import load_model
     from nodes.estimator.narx import NarxEstimator

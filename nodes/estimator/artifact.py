@@ -14,6 +14,15 @@ weights read back bit-for-bit)::
       "checksum_sha256": "..."    # sha256 of the canonical JSON of architecture+scaling+weights
     }
 
+Format version 2 adds what the model was trained on, inside the checksummed part::
+
+      "trained_on": {"level": "cell" | "pack", "capacity_Ah": f, "voltage_range_V": [lo, hi]},
+
+and may set ``architecture.current_input`` (``"sample"``, the default, or ``"dt-weighted"``, see
+``nodes.estimator.narx``). A version-1 file is a model of the 48 V pack (25 Ah) with the
+current entering as sampled. The writer uses version 1 for exactly such models (so their
+bytes and checksums do not change) and version 2 for every other one.
+
 The model id is ``layout<N>:<first 8 hex digits of the checksum>``.
 """
 
@@ -37,14 +46,22 @@ __all__ = [
 ]
 
 FORMAT = "soc-hil-narx"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: versions this runtime reads
+READ_VERSIONS = (1, 2)
+LEVELS = ("cell", "pack")
 
 
 class ArtifactError(ValueError):
     """A model artifact that is corrupt, of another format or inconsistent with itself."""
 
 
+def _version(model: NarxModel) -> int:
+    return 1 if model.trained_on is None and model.arch.current_input == "sample" else 2
+
+
 def _core(model: NarxModel) -> dict:
+    extra = {} if _version(model) == 1 else {"trained_on": _trained_on(model)}
     return {
         "architecture": model.arch.to_dict(),
         "scaling": {
@@ -59,7 +76,35 @@ def _core(model: NarxModel) -> dict:
             "W2": model.W2.tolist(),
             "b2": model.b2,
         },
+        **extra,
     }
+
+
+def _trained_on(model: NarxModel) -> dict:
+    """The ``trained_on`` block of ``model`` (a pack model's default when it has none)."""
+    if model.trained_on is not None:
+        return model.trained_on
+    j = model.arch.inputs.index("voltage_V")
+    return {
+        "level": "pack",
+        "capacity_Ah": 25.0,
+        "voltage_range_V": [float(model.x_min[j]), float(model.x_max[j])],
+    }
+
+
+def _check_trained_on(d) -> dict:
+    if not isinstance(d, dict):
+        raise ValueError("trained_on must be an object")
+    level = d.get("level")
+    if level not in LEVELS:
+        raise ValueError(f"trained_on.level must be one of {LEVELS}, got {level!r}")
+    cap = d.get("capacity_Ah")
+    if not (isinstance(cap, int | float) and not isinstance(cap, bool) and cap > 0):
+        raise ValueError(f"trained_on.capacity_Ah must be a positive number, got {cap!r}")
+    vr = d.get("voltage_range_V")
+    if not (isinstance(vr, list) and len(vr) == 2 and all(isinstance(x, int | float) for x in vr)):
+        raise ValueError(f"trained_on.voltage_range_V must be [lo, hi], got {vr!r}")
+    return {"level": level, "capacity_Ah": float(cap), "voltage_range_V": [float(x) for x in vr]}
 
 
 def checksum(core: dict) -> str:
@@ -72,7 +117,7 @@ def model_to_dict(model: NarxModel) -> dict:
     core = _core(model)
     return {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": _version(model),
         **core,
         "training": model.training,
         "checksum_sha256": checksum(core),
@@ -85,13 +130,15 @@ def model_from_dict(d: dict, source: str = "artifact") -> NarxModel:
         raise ArtifactError(f"{source}: not a JSON object")
     if d.get("format") != FORMAT:
         raise ArtifactError(f"{source}: format is {d.get('format')!r}, expected {FORMAT!r}")
-    if d.get("format_version") != FORMAT_VERSION:
+    version = d.get("format_version")
+    if version not in READ_VERSIONS or isinstance(version, bool):
         raise ArtifactError(
-            f"{source}: format_version {d.get('format_version')!r} is not supported "
-            f"(this runtime reads {FORMAT_VERSION})"
+            f"{source}: format_version {version!r} is not supported "
+            f"(this runtime reads {', '.join(map(str, READ_VERSIONS))})"
         )
     try:
-        core = {k: d[k] for k in ("architecture", "scaling", "weights")}
+        keys = ("architecture", "scaling", "weights") + (("trained_on",) if version >= 2 else ())
+        core = {k: d[k] for k in keys}
         arch = NarxArchitecture.from_dict(core["architecture"])
         s, w = core["scaling"], core["weights"]
         model = NarxModel(
@@ -105,7 +152,10 @@ def model_from_dict(d: dict, source: str = "artifact") -> NarxModel:
             W2=w["W2"],
             b2=w["b2"],
             training=d.get("training", {}),
+            trained_on=_check_trained_on(core["trained_on"]) if version >= 2 else None,
         )
+        if version == 1 and arch.current_input != "sample":
+            raise ValueError("current_input needs format_version 2")
     except KeyError as exc:
         raise ArtifactError(f"{source}: missing key {exc}") from None
     except (TypeError, ValueError) as exc:

@@ -9,14 +9,26 @@ from nodes.estimator.base import check_initial_soc, inputs_ok
 __all__ = ["CoulombEstimator"]
 
 
+#: the nominal capacity a BMS knows [Ah]: the 48 V pack's, and the LG 18650HG2's datasheet value
+NOMINAL_CAPACITY_AH = {"pack": 25.0, "cell": 3.0}
+
+
 class CoulombEstimator:
-    """SOC(k) = SOC(k-1) − I(k)·dt(k) / (3600·Q). No correction: sensor error drifts freely."""
+    """SOC(k) = SOC(k-1) − I(k)·dt(k) / (3600·Q). No correction: sensor error drifts freely.
+
+    ``capacity_Ah`` defaults to the nominal capacity of ``level`` (:data:`NOMINAL_CAPACITY_AH`).
+    """
 
     name = "coulomb"
 
-    def __init__(self, capacity_Ah: float = 25.0) -> None:
+    def __init__(self, capacity_Ah: float | None = None, level: str = "pack") -> None:
+        if level not in NOMINAL_CAPACITY_AH:
+            raise ValueError(f"level must be 'cell' or 'pack', got {level!r}")
+        if capacity_Ah is None:
+            capacity_Ah = NOMINAL_CAPACITY_AH[level]
         if not (math.isfinite(capacity_Ah) and capacity_Ah > 0):
             raise ValueError(f"capacity_Ah must be a positive number, got {capacity_Ah!r}")
+        self.level = level
         self.capacity_Ah = float(capacity_Ah)
         self.model_id = f"coulomb:{self.capacity_Ah:g}Ah"
         self._scale = 1.0 / (3600.0 * self.capacity_Ah)

@@ -17,6 +17,7 @@ interpolated bilinearly per step. It never reads the plant's tables.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from bisect import bisect_right
@@ -46,6 +47,21 @@ class EkfCellParams:
     r1_ohm: tuple[float, ...]
     tau1_s: tuple[float, ...]
     activation_energy_J_per_mol: float
+    n_series: int = 14
+    cell_capacity_Ah: float = 2.78074  # the cell's C/20 capacity at 25 °C, the I/Q rule's
+
+    def at_cell_level(self) -> EkfCellParams:
+        """The same model for one cell: OCV / n_series, R · Q_pack / (n_series · Q_cell), the
+        cell's capacity (the I/Q rule the pack parameters were scaled by, undone)."""
+        r_scale = self.capacity_Ah / (self.n_series * self.cell_capacity_Ah)
+        return dataclasses.replace(
+            self,
+            capacity_Ah=self.cell_capacity_Ah,
+            ocv_V=tuple(tuple(v / self.n_series for v in row) for row in self.ocv_V),
+            r0_ohm=tuple(r * r_scale for r in self.r0_ohm),
+            r1_ohm=tuple(r * r_scale for r in self.r1_ohm),
+            n_series=1,
+        )
 
     def tables(self, soc, temp_C) -> tuple[np.ndarray, ...]:
         """(OCV [V], R0 [Ω], R1 [Ω], τ1 [s]) at grids ``soc`` (m,) × ``temp_C`` (k,): (k, m)."""
@@ -92,9 +108,10 @@ def _grid(params: EkfCellParams) -> _Grid:
     return _Grid(params)
 
 
-@lru_cache(maxsize=1)
-def _shipped_params() -> EkfCellParams:
-    return load_ekf_params()
+@lru_cache(maxsize=2)
+def _shipped_params(level: str = "pack") -> EkfCellParams:
+    p = load_ekf_params()
+    return p.at_cell_level() if level == "cell" else p
 
 
 def load_ekf_params(path=None) -> EkfCellParams:
@@ -114,6 +131,8 @@ def load_ekf_params(path=None) -> EkfCellParams:
             r1_ohm=tuple(float(x) for x in d["r1_ohm"]),
             tau1_s=tuple(float(x) for x in d["tau1_s"]),
             activation_energy_J_per_mol=float(d["activation_energy_J_per_mol"]),
+            n_series=int(d.get("n_series", 14)),
+            cell_capacity_Ah=float(d.get("cell_reference_capacity_Ah", 2.78074)),
         )
     except KeyError as exc:
         raise ValueError(f"EKF parameter file {src}: missing key {exc.args[0]!r}") from None
@@ -179,11 +198,22 @@ class EkfEstimator:
     def __init__(
         self,
         params: EkfCellParams | None = None,
-        current_noise_A: float = 1.0,
-        voltage_noise_V: float = 0.05,
+        current_noise_A: float | None = None,
+        voltage_noise_V: float | None = None,
         initial_soc_std: float = 0.1,
+        level: str = "pack",
     ) -> None:
-        params = params or _shipped_params()
+        """``level``: "pack" or "cell" for the shipped parameters (ignored with ``params``, whose
+        ``n_series`` says it). The noise defaults (1 A and 50 mV at pack level) scale with it."""
+        if level not in ("cell", "pack"):
+            raise ValueError(f"level must be 'cell' or 'pack', got {level!r}")
+        params = params or _shipped_params(level)
+        self.level = "cell" if params.n_series == 1 else "pack"
+        cell = self.level == "cell"
+        if current_noise_A is None:
+            current_noise_A = 1.0 * params.capacity_Ah / 25.0 if cell else 1.0
+        if voltage_noise_V is None:
+            voltage_noise_V = 0.05 / 14.0 if cell else 0.05
         for key, val in (
             ("current_noise_A", current_noise_A),
             ("voltage_noise_V", voltage_noise_V),
@@ -197,6 +227,7 @@ class EkfEstimator:
         self._sig_i = float(current_noise_A)
         self._r = float(voltage_noise_V) ** 2
         self._p0 = float(initial_soc_std) ** 2
+        self._p22_0 = 1e-4 / 14.0**2 if cell else 1e-4  # v_rc variance [V²]: 10 mV at the pack
         self.model_id = f"ekf:1rc-hppc:{params.capacity_Ah:g}Ah"
         self._soc: float | None = None
 
@@ -204,7 +235,7 @@ class EkfEstimator:
         self._soc = check_initial_soc(initial_soc)
         self._vrc = 0.0
         # covariance [[p11, p12], [p12, p22]]
-        self._p11, self._p12, self._p22 = self._p0, 0.0, 1e-4
+        self._p11, self._p12, self._p22 = self._p0, 0.0, self._p22_0
 
     def step(self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float) -> float:
         if self._soc is None:

@@ -15,6 +15,13 @@ current one*; input delays 0:1; output delays 1:2; 6 neurons. Right after ``rese
 over the samples seen so far (fewer than 500). A delayed input before the first sample takes the
 first sample's value. Either layout may take the cell temperature as one more series (the
 shipped models do: the OCV depends on it). No torch here: this module is what a BMS host runs.
+
+Irregular sampling (measured files, 0.5–1.1 s steps): delays and moving-average windows count
+samples, not seconds (500 samples at 1 s ≈ 500 s). With ``current_input = "dt-weighted"`` the
+current enters the network as ``I·dt/T_s`` (T_s = ``sample_period_s``): the current that moves in
+one nominal period the charge the sample moved in its own step, so the network's coulomb count
+follows each sample's real dt; with ``"sample"`` (the pack models, trained on a regular 10 Hz
+grid) it enters as measured and ``dt`` is not used.
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ __all__ = [
 
 #: input series a layout may use, in regressor order
 SERIES = ("current_A", "voltage_V", "current_avg_A", "voltage_avg_V", "temperature_C")
+#: how the current enters the network (module docstring)
+CURRENT_INPUTS = ("sample", "dt-weighted")
 
 
 @dataclass(frozen=True)
@@ -55,8 +64,13 @@ class NarxArchitecture:
     hidden: int
     average_window: int = 0
     sample_period_s: float = 0.1
+    current_input: str = "sample"
 
     def __post_init__(self) -> None:
+        if self.current_input not in CURRENT_INPUTS:
+            raise ValueError(
+                f"current_input must be one of {CURRENT_INPUTS}, got {self.current_input!r}"
+            )
         if not self.inputs or any(s not in SERIES for s in self.inputs):
             raise ValueError(f"inputs must be a non-empty subset of {SERIES}, got {self.inputs!r}")
         uses_avg = any(s.endswith("_avg_A") or s.endswith("_avg_V") for s in self.inputs)
@@ -89,6 +103,7 @@ class NarxArchitecture:
         return self.hidden * (self.n_regressors + 2) + 1
 
     def to_dict(self) -> dict:
+        extra = {} if self.current_input == "sample" else {"current_input": self.current_input}
         return {
             "layout": self.layout,
             "inputs": list(self.inputs),
@@ -98,6 +113,7 @@ class NarxArchitecture:
             "activation": "tanh",
             "average_window": self.average_window,
             "sample_period_s": self.sample_period_s,
+            **extra,
         }
 
     @classmethod
@@ -112,6 +128,7 @@ class NarxArchitecture:
             hidden=int(d["hidden"]),
             average_window=int(d.get("average_window", 0)),
             sample_period_s=float(d.get("sample_period_s", 0.1)),
+            current_input=str(d.get("current_input", "sample")),
         )
 
 
@@ -174,9 +191,18 @@ class MovingAverage:
         return self._sum / self._n
 
 
-def input_series(arch: NarxArchitecture, current_A, voltage_V, temperature_C=None) -> np.ndarray:
-    """Raw (unscaled) input series of a whole record, shape (n, len(arch.inputs))."""
+def input_series(
+    arch: NarxArchitecture, current_A, voltage_V, temperature_C=None, dt_s=None
+) -> np.ndarray:
+    """Raw (unscaled) input series of a whole record, shape (n, len(arch.inputs)).
+
+    ``dt_s``: each sample's step [s], shape (n,) (``nodes.dataset.sample_dt_s``); needed when
+    the current is dt-weighted."""
     i = np.asarray(current_A, dtype=np.float64).reshape(-1)
+    if arch.current_input == "dt-weighted":
+        if dt_s is None:
+            raise ValueError("this architecture weights the current by dt: pass dt_s")
+        i = i * (np.asarray(dt_s, dtype=np.float64).reshape(-1) / arch.sample_period_s)
     v = np.asarray(voltage_V, dtype=np.float64).reshape(-1)
     cols = {"current_A": i, "voltage_V": v}
     if "temperature_C" in arch.inputs:
@@ -233,6 +259,9 @@ class NarxModel:
     b2: float
     training: dict = field(default_factory=dict)
     checksum: str = ""
+    #: what it was trained on: ``{"level": "cell"|"pack", "capacity_Ah", "voltage_range_V"}``;
+    #: None = the 48 V pack of the datasets (artifacts of format version 1)
+    trained_on: dict | None = None
 
     def __post_init__(self) -> None:
         a = self.arch
@@ -262,6 +291,11 @@ class NarxModel:
             raise ValueError("scaling ranges must have max > min")
 
     @property
+    def level(self) -> str:
+        """ "cell" or "pack": the level of the data it was trained on (and only runs on)."""
+        return self.trained_on["level"] if self.trained_on else "pack"
+
+    @property
     def name(self) -> str:
         return f"layout{self.arch.layout}"
 
@@ -275,7 +309,7 @@ class NarxModel:
 
 
 def loop_diagnostics(
-    model: NarxModel, current_A, voltage_V, temperature_C, soc, sample_period_s: float
+    model: NarxModel, current_A, voltage_V, temperature_C, soc, sample_period_s: float, dt_s=None
 ) -> dict:
     """The closed loop linearised along the reference path (series of shape (n,)).
 
@@ -288,7 +322,7 @@ def loop_diagnostics(
     SOC], the error the estimate drifts to when the run is long against τ.
     """
     a = model.arch
-    xs = scale(input_series(a, current_A, voltage_V, temperature_C), model.x_min, model.x_max)
+    xs = scale(input_series(a, current_A, voltage_V, temperature_C, dt_s), model.x_min, model.x_max)
     ys = scale(np.asarray(soc, dtype=np.float64), model.y_min, model.y_max)
     depth = max(max(a.input_delays), max(a.output_delays))
     z = regressors(a, xs, ys)[depth:]
@@ -306,8 +340,9 @@ def loop_diagnostics(
 class NarxEstimator:
     """Closed-loop NARX estimator: feeds back its own previous estimates (as a BMS runs it).
 
-    The network ignores ``dt_s`` (it is trained at one sample period, ``arch.sample_period_s``)
-    and uses ``temperature_C`` only when it is one of its inputs; all four values must still be
+    ``dt_s`` weights the current when the architecture says so (module docstring) and is
+    otherwise unused (the network is trained at one sample period, ``arch.sample_period_s``);
+    ``temperature_C`` is used only when it is one of the inputs. All four values must still be
     finite (and ``dt_s`` > 0) for a sample to be accepted, else the previous estimate is held.
     """
 
@@ -316,6 +351,8 @@ class NarxEstimator:
         a = model.arch
         self.name = model.name
         self.model_id = model.model_id
+        self.level = model.level
+        self._period_s = a.sample_period_s if a.current_input == "dt-weighted" else None
         self._W1 = model.W1
         self._b1 = model.b1
         self._W2 = model.W2
@@ -348,6 +385,8 @@ class NarxEstimator:
         if not inputs_ok(current_A, voltage_V, temperature_C, dt_s):
             return self._soc
         current_A = float(current_A)
+        if self._period_s is not None:  # the same arithmetic as input_series
+            current_A *= dt_s / self._period_s
         voltage_V = float(voltage_V)
         raw = []
         for s in self.model.arch.inputs:

@@ -7,6 +7,11 @@ reset at each run start, from the run's announced ``initial_soc`` (the BMS's sto
 UDP) is answered again from cache without touching the state; an older one is dropped. A malformed
 or non-finite measurement is counted, logged (rate-limited) and skipped.
 
+A run is of one level (the ``level`` of its start message: the 48 V pack or one measured cell).
+coulomb and ekf are built for the run's level; a NARX artifact runs only at the level it was
+trained on, and a run of the other level is refused: logged as an error, counted
+(``refused``), and none of its measurements answered.
+
 Examples:
   soc-hil estimator --model layout2
   soc-hil estimator --model models/layout1.json --listen tcp/127.0.0.1:7448
@@ -50,6 +55,8 @@ class RigState:
     stale: int = 0
     before_start: int = 0
     clipped: int = 0
+    refused: int = 0
+    refused_run_id: str | None = None
 
 
 class EstimatorService:
@@ -62,7 +69,7 @@ class EstimatorService:
         *,
         make: Callable[[str], Estimator] = make_estimator,
     ) -> None:
-        """``make`` builds one rig's estimator from ``model_spec`` (tests inject wrappers)."""
+        """``make(spec, level)`` builds one rig's estimator (tests inject wrappers)."""
         self._model_spec = model_spec
         self._make = make
         self._override = (
@@ -82,6 +89,31 @@ class EstimatorService:
             state = self.rigs[rig] = RigState(self._make(self._model_spec))
         return state
 
+    def _at_level(self, rig: str, state: RigState, msg: RunControl) -> bool:
+        """Make the rig's estimator one of the run's level; False (run refused) if none is."""
+        if getattr(state.estimator, "level", "pack") != msg.level:
+            est = self._make(self._model_spec, level=msg.level)
+            if getattr(est, "level", "pack") == msg.level:
+                state.estimator = est
+        level = getattr(state.estimator, "level", "pack")
+        if level == msg.level:
+            return True
+        if state.refused_run_id != msg.run_id:
+            state.refused += 1
+            state.refused_run_id = msg.run_id
+            log.error(
+                "rig %s: run %s refused: its data is %s-level and model %s is %s-level "
+                "(start the plant with --scale-to %s, or serve a %s-level model)",
+                rig,
+                msg.run_id,
+                msg.level,
+                state.estimator.model_id,
+                level,
+                level,
+                msg.level,
+            )
+        return False
+
     def on_run(self, rig: str, payload: bytes) -> None:
         msg = self._run_decoder.decode(payload)
         with self._lock:
@@ -89,6 +121,9 @@ class EstimatorService:
             if msg.event == "start":
                 if msg.run_id == state.run_id:
                     return  # a repeated announcement
+                if not self._at_level(rig, state, msg):
+                    state.run_id = None
+                    return
                 soc0 = self._override if self._override is not None else msg.initial_soc
                 state.estimator.reset(check_initial_soc(soc0))
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
@@ -218,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
                 "stale": s.stale,
                 "before_start": s.before_start,
                 "clipped": s.clipped,
+                "refused_runs": s.refused,
             }
             for rig, s in service.rigs.items()
         }

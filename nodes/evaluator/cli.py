@@ -7,8 +7,16 @@ is within the tolerance of the reference for good is reported too. For a NARX ne
 closed loop linearised along the reference path is reported as well: the time constant with
 which it pulls an error back and the offset it settles at.
 
+The data file may be a dataset CSV (pack level), a measured LG HG2 drive cycle or a generic
+measured CSV (cell or pack level, see README "Measured data"). The estimator must be of the
+file's level: a pack model on a cell file (or the reverse) is an error unless --scale-to moves
+the file to the model's level. coulomb and ekf take the file's level (coulomb counts with the
+nominal capacity: 25 Ah pack, 3 Ah cell). --current-offset-A / --current-gain perturb the
+current the estimator sees, never the reference.
+
   soc-hil evaluate --model layout2 --data data/test_a.csv
   soc-hil evaluate --model ekf --data data/test_b.csv --initial-soc 0.7 --json
+  soc-hil evaluate --model lg_hg2_layout2 --data 551_US06_processed.csv --current-offset-A 0.03
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import argparse
 import json
 
 from nodes.argtypes import existing_file, fraction, positive_float
+from nodes.datainput import add_data_args, read_data
 from nodes.errors import UserError
 
 
@@ -25,15 +34,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--model",
         required=True,
         metavar="SPEC",
-        help="model artifact path, or coulomb | ekf | layout1 | layout2",
+        help="model artifact path, or coulomb | ekf | layout1 | layout2 | lg_hg2_layout1 | "
+        "lg_hg2_layout2",
     )
     parser.add_argument(
         "--data",
         type=existing_file,
         required=True,
         metavar="CSV",
-        help="dataset CSV (soc-hil datasets)",
+        help="dataset CSV (soc-hil datasets) or a measured file (LG HG2 or generic measured CSV)",
     )
+    add_data_args(parser)
     parser.add_argument(
         "--initial-soc",
         type=fraction,
@@ -56,18 +67,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nodes.dataset import load_csv, require_pack_level
     from nodes.estimator import make_estimator
     from nodes.evaluator.offline import evaluate
 
+    ds = read_data(args, "soc-hil evaluate")
     try:
-        ds = require_pack_level(load_csv(args.data), "soc-hil evaluate")
-    except ValueError as exc:
-        raise UserError(f"bad --data: {exc}") from None
-    try:
-        est = make_estimator(args.model)
+        est = make_estimator(args.model, level=ds.level)
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model {args.model!r}: {exc}") from None
+    if est.level != ds.level:
+        ds = read_data(args, f"model {est.model_id}", level=est.level)
     # anything raised from here on is not the user's mistake
     res = evaluate(est, ds, args.initial_soc, args.tolerance)
     res["data"] = str(args.data)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from nodes.dataset import Dataset
+from nodes.dataset import Dataset, sample_dt_s
 from nodes.estimator import Estimator, make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
 from nodes.metrics import recovery_time_s, soc_metrics
@@ -20,8 +20,15 @@ __all__ = ["evaluate", "estimate_series"]
 
 def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | None = None):
     """(estimator, SOC estimates of shape (n,)) of estimator ``spec`` (a spec for
-    ``make_estimator``, or an estimator) run over ``ds``."""
-    est = make_estimator(spec) if isinstance(spec, str) else spec
+    ``make_estimator``, or an estimator) run over ``ds``. ``ValueError`` when the estimator
+    is of another level (cell or pack) than ``ds``."""
+    est = make_estimator(spec, level=ds.level) if isinstance(spec, str) else spec
+    level = getattr(est, "level", "pack")
+    if level != ds.level:
+        raise ValueError(
+            f"{est.model_id} is a {level}-level estimator and {ds.name} is {ds.level}-level "
+            "data: move the data with nodes.dataset.to_level first"
+        )
     soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
     soc = run_offline(est, ds.current_A, ds.voltage_V, ds.temperature_C, ds.time_s, soc0)
     return est, soc
@@ -53,7 +60,13 @@ def evaluate(
     if isinstance(est, NarxEstimator):
         out.update(
             loop_diagnostics(
-                est.model, ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.sample_period_s
+                est.model,
+                ds.current_A,
+                ds.voltage_V,
+                ds.temperature_C,
+                ds.soc,
+                ds.sample_period_s,
+                sample_dt_s(ds.time_s),
             )
         )
     return out

@@ -57,23 +57,26 @@ EARLY_MAX = 4096
 
 
 class ModelResolver:
-    """Maps an estimate's ``model`` id to an estimator spec to rerun offline."""
+    """Maps an estimate's ``model`` id to the estimator spec and level to rerun offline (coulomb
+    and ekf have one id per level, a NARX artifact one in all)."""
 
     def __init__(self, specs: list[str], *, skip_missing: bool = False) -> None:
-        self._by_id: dict[str, str] = {}
+        self._by_id: dict[str, tuple[str, str]] = {}
         self._names: dict[str, str] = {}
         for spec in specs:
-            try:
-                est = make_estimator(spec)
-            except FileNotFoundError as exc:
-                if not skip_missing:
-                    raise
-                log.warning("no simulation for %s: %s", spec, exc)
-                continue
-            self._by_id[est.model_id] = spec
-            self._names[est.model_id] = est.name
+            for level in ("pack", "cell"):
+                try:
+                    est = make_estimator(spec, level=level)
+                except FileNotFoundError as exc:
+                    if not skip_missing:
+                        raise
+                    log.warning("no simulation for %s: %s", spec, exc)
+                    break
+                self._by_id.setdefault(est.model_id, (spec, getattr(est, "level", "pack")))
+                self._names[est.model_id] = est.name
 
-    def spec(self, model_id: str) -> str | None:
+    def spec(self, model_id: str) -> tuple[str, str] | None:
+        """(spec, level) of ``model_id``, None when unknown."""
         return self._by_id.get(model_id)
 
     def name(self, model_id: str) -> str:
@@ -97,6 +100,7 @@ class RunState:
     out_of_range: int = 0
     recorded: int = 0  # samples [0, recorded) are in the recording
     recorder: object | None = None
+    level: str = "pack"
 
     def __post_init__(self) -> None:
         for name in (
@@ -154,6 +158,7 @@ class Collector:
                     msg.sample_period_s,
                     msg.initial_soc,
                     now_s,
+                    level=msg.level,
                 )
                 log.info("run %s started: %s, %d samples", msg.run_id, msg.dataset, msg.samples)
                 early, self._early = self._early, collections.deque(maxlen=EARLY_MAX)
@@ -273,7 +278,7 @@ def score_run(
         idx = np.flatnonzero(have_meas)
         sim = np.full(st.samples, np.nan)
         sim[idx] = run_offline(
-            make_estimator(spec),
+            make_estimator(*spec),
             st["current_A"][idx],
             st["voltage_V"][idx],
             st["temperature_C"][idx],
@@ -283,7 +288,14 @@ def score_run(
         ok = have_ref & np.isfinite(sim)
         rows.append(
             SummaryRow(
-                layout, st.dataset, "sim", received=int(ok.sum()), lost=0, duplicates=0, late=0
+                layout,
+                st.dataset,
+                "sim",
+                received=int(ok.sum()),
+                lost=0,
+                duplicates=0,
+                late=0,
+                level=st.level,
             ).with_metrics(soc_metrics(st["ref_soc"][ok], sim[ok]))
         )
     elif st.model_id:
@@ -311,6 +323,7 @@ def score_run(
         run_id=st.run_id,
         model=st.model_id,
         compute_us_p50=percentiles(st["compute_us"])["p50"],
+        level=st.level,
     )
     if have_est.any():
         hil = hil.with_metrics(soc_metrics(st["ref_soc"][have_est], st["est_soc"][have_est]))

@@ -510,19 +510,24 @@ def readme_block(run_dir: Path, rows: list[SummaryRow], info: dict) -> str:
     )
 
 
+def replace_marked_block(path: Path, begin_mark: str, end_mark: str, block: str) -> Path:
+    """Replace the text of ``path`` from ``begin_mark`` to ``end_mark`` (both included) by
+    ``block`` (which carries the marks again); ``ValueError`` when the marks are missing."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    begin, end = text.find(begin_mark), text.find(end_mark)
+    if begin < 0 or end < begin:
+        raise ValueError(f"{path}: no generated block ({begin_mark} ... {end_mark})")
+    path.write_text(text[:begin] + block + text[end + len(end_mark) :], encoding="utf-8")
+    return path
+
+
 def update_readme(readme: Path, run_dir: Path) -> Path:
     """Replace the results block of ``readme`` with ``run_dir``'s Table 5."""
-    readme = Path(readme)
-    text = readme.read_text(encoding="utf-8")
-    begin, end = text.find(README_BEGIN), text.find(README_END)
-    if begin < 0 or end < begin:
-        raise ValueError(f"{readme}: no results block ({README_BEGIN} ... {README_END})")
     info, rows = load_summary(run_dir)
     if not rows:
         raise ValueError(f"{run_dir}: no summary rows to put in {readme}")
-    block = readme_block(run_dir, rows, info)
-    readme.write_text(text[:begin] + block + text[end + len(README_END) :], encoding="utf-8")
-    return readme
+    return replace_marked_block(readme, README_BEGIN, README_END, readme_block(run_dir, rows, info))
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

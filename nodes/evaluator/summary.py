@@ -73,6 +73,8 @@ class SummaryRow:
     run_id: str | None = None
     model: str | None = None
     compute_us_p50: float | None = None
+    #: "pack" or "cell": what the run's data is of (the run message's level)
+    level: str = "pack"
     #: filled in by the report from a recording, never written to summary.json
     from_recording: bool = field(default=False, compare=False)
 
@@ -113,6 +115,7 @@ class SummaryRow:
             run_id=None if d.get("run_id") is None else str(d["run_id"]),
             model=None if d.get("model") is None else str(d["model"]),
             compute_us_p50=as_float(d.get("compute_us_p50")),
+            level="cell" if d.get("level") == "cell" else "pack",
         )
 
     def with_metrics(self, metrics: dict, **changes) -> SummaryRow:

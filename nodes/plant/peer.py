@@ -5,15 +5,19 @@ the measurement (sensor current, terminal voltage, cell temperature; for the est
 ``seq = k``. A run is framed by ``run`` messages: ``start`` (dataset, samples, sample period,
 the BMS's stored SOC at power-up) and ``end``.
 
-Pacing (--pace): ``realtime`` sends one sample per sample period (the paper's HIL, 10 Hz),
-``Nx`` N times faster, ``lockstep`` sends sample k+1 only after the estimate of k arrived (the
-fastest lossless run; a measurement whose estimate does not come within --lockstep-timeout-s is
-sent again, up to --retries times, then counted as lost).
+Pacing (--pace): ``realtime`` sends each sample at its time stamp (the paper's HIL: 10 Hz; a
+measured file's own irregular steps), ``Nx`` N times faster, ``lockstep`` sends sample k+1 only
+after the estimate of k arrived (the fastest lossless run; a measurement whose estimate does not
+come within --lockstep-timeout-s is sent again, up to --retries times, then counted as lost).
 
 Examples:
   soc-hil plant --data data/test_a.csv --pace lockstep
   soc-hil plant --cycle us06 --strategy cd --pace realtime
   soc-hil plant --data data/test_b.csv --transport udp --pace 10x
+  soc-hil plant --data 551_US06_processed.csv --current-offset-A 0.03 --pace lockstep
+
+A measured file runs at its own level (one cell): the run's start message says so, and an
+estimator of the other level refuses the run. --scale-to moves it by the I/Q rule first.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ from tqdm import tqdm
 
 from codec.messages import Decoder, Estimate, Measurement, Reference, RunControl, encode
 from nodes.argtypes import existing_file, fraction, int_at_least, pace, positive_float
-from nodes.dataset import Dataset, load_csv, require_pack_level
+from nodes.datainput import add_data_args, read_data
+from nodes.dataset import Dataset, load_csv, require_reference
 from nodes.errors import UserError
 from nodes.runtime import (
     CpuLatencyQos,
@@ -57,9 +62,9 @@ def wire_name(text: str) -> str:
 
 
 def run_from_csv(path: str | Path, limit: int | None = None) -> Dataset:
-    """A pack-level dataset CSV (see `nodes.dataset`) as a run; `limit` keeps its first
-    samples. ``ValueError`` for a cell-level measured file."""
-    return require_pack_level(load_csv(path), "soc-hil plant").head(limit)
+    """A data file as a run at its own level (a dataset CSV, or a measured file of one cell);
+    `limit` keeps its first samples."""
+    return require_reference(load_csv(path), "soc-hil plant").head(limit)
 
 
 @dataclass
@@ -185,7 +190,7 @@ class RunSender:
             self.lockstep = False
 
     def send_paced(self, pace: Pace, stop: StopFlag, bar) -> None:
-        pacer = Pacer(self.run.sample_period_s, pace)
+        pacer = Pacer(self.run.time_s, pace)
         for k in range(self.run.n):
             if stop.is_set():
                 break
@@ -252,6 +257,7 @@ def publish_run(
             samples=run.n,
             sample_period_s=run.sample_period_s,
             initial_soc=soc0,
+            level=run.level,
         )
         # Control messages are rare and a lost one stalls a UDP run: send each three times
         # (receivers ignore repeats of the same run_id/event).
@@ -293,7 +299,11 @@ def publish_run(
 def configure(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument(
-        "--data", type=existing_file, metavar="CSV", help="replay a dataset CSV (soc-hil datasets)"
+        "--data",
+        type=existing_file,
+        metavar="CSV",
+        help="replay a dataset CSV (soc-hil datasets) or a measured file (LG HG2 or generic "
+        "measured CSV) at its own level, honouring its time stamps",
     )
     src.add_argument(
         "--cycle",
@@ -371,16 +381,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
+    add_data_args(parser)
     add_low_latency_arg(parser)
     add_transport_args(parser)
 
 
 def _run_from_args(args: argparse.Namespace) -> Dataset:
     if args.data:
-        try:
-            return run_from_csv(args.data, args.limit)
-        except ValueError as exc:
-            raise UserError(f"bad --data: {exc}") from None
+        return read_data(args, "soc-hil plant").head(args.limit)
     from nodes.plant.cycles import CYCLE_NAMES
     from nodes.plant.live import run_from_cycle
 

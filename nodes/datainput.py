@@ -1,0 +1,94 @@
+"""The one way a command reads a data file: format, sign, level and current-sensor flags.
+
+``add_data_args`` adds the flags; ``read_data`` applies them in a fixed order: read (format from
+the header, see ``nodes.dataset``), check the reference, move to ``--scale-to`` (I/Q rule), check
+the level against what the command runs at, then add the current-sensor error to what the
+estimator sees (never to the reference).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from nodes.argtypes import finite_float, positive_float
+from nodes.dataset import (
+    CELL_CAPACITY_AH,
+    CURRENT_SIGNS,
+    Dataset,
+    load_csv,
+    require_level,
+    require_reference,
+    to_level,
+    with_current_error,
+)
+from nodes.errors import UserError
+
+__all__ = ["add_data_args", "read_data"]
+
+
+def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True) -> None:
+    """The data-file flags; ``sensor``: also the current-sensor error flags."""
+    parser.add_argument(
+        "--current-sign",
+        choices=CURRENT_SIGNS,
+        default=None,
+        help="generic measured CSV only: the sign its current gives a discharge "
+        "(default discharge-positive)",
+    )
+    parser.add_argument(
+        "--scale-to",
+        choices=("cell", "pack"),
+        default=None,
+        metavar="LEVEL",
+        help="run the file at LEVEL (cell | pack) by the I/Q rule: pack current = cell current x "
+        "25 Ah / cell capacity, pack voltage = 14 x cell voltage",
+    )
+    parser.add_argument(
+        "--cell-capacity-Ah",
+        type=positive_float,
+        default=CELL_CAPACITY_AH,
+        metavar="Q",
+        help=f"cell capacity of --scale-to [Ah] (default {CELL_CAPACITY_AH:g}, the LG 18650HG2's "
+        "C/20 capacity at 25 degC)",
+    )
+    if sensor:
+        parser.add_argument(
+            "--current-offset-A",
+            type=finite_float,
+            default=0.0,
+            metavar="X",
+            help="current-sensor offset added to what the estimator sees [A] (positive = more "
+            "discharge read than flowed; the reference is untouched)",
+        )
+        parser.add_argument(
+            "--current-gain",
+            type=positive_float,
+            default=1.0,
+            metavar="G",
+            help="current-sensor gain: the estimator sees G x current (1.01 = +1 %%)",
+        )
+
+
+def read_data(
+    args: argparse.Namespace,
+    what: str,
+    level: str | None = None,
+    path=None,
+    flag: str = "--data",
+) -> Dataset:
+    """The data file of ``args.data`` (or ``path``) with the flags of :func:`add_data_args`
+    applied; ``level``: the level ``what`` runs at (None: any). ``UserError`` naming ``flag``
+    and the problem."""
+    path = args.data if path is None else path
+    try:
+        ds = require_reference(load_csv(path, args.current_sign), what)
+        if args.scale_to is not None:
+            ds = to_level(ds, args.scale_to, args.cell_capacity_Ah)
+        if level is not None:
+            ds = require_level(ds, level, what)
+        ds = with_current_error(
+            ds, getattr(args, "current_offset_A", 0.0), getattr(args, "current_gain", 1.0)
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        raise UserError(f"bad {flag}: {exc}") from None
+    return ds
