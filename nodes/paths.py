@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 #: names of the shipped NARX artifacts (``nodes/estimator/models/<name>.json``)
-SHIPPED_MODELS = ("layout1", "layout2")
+SHIPPED_MODELS = ("layout1", "layout2", "lg_hg2_layout1", "lg_hg2_layout2")
 
 _MODELS = "nodes.estimator.models"  # package of the shipped artifacts and the EKF parameters
 _PLANT_DATA = "nodes.plant.data"  # package of the cell tables and drive cycles

@@ -175,7 +175,7 @@ def test_demo_runs_a_measured_cell_file_at_cell_level(tmp_path, transport, run_p
     rows = json.loads((out / "summary.json").read_text())["runs"]
     n = 600 if run_pace == "lockstep" else 120
     assert {(r["layout"], r["mode"]) for r in rows} == {
-        (m, mode) for m in ("layout2", "coulomb") for mode in ("sim", "hil")
+        (m, mode) for m in ("layout2-cell", "coulomb") for mode in ("sim", "hil")
     }
     for r in rows:
         assert r["level"] == "cell" and r["dataset"] == "lg_hg2_551_US06_excerpt"

@@ -72,6 +72,8 @@ def test_wheel_holds_every_package_model_and_table(wheel):
     for f in (
         "nodes/estimator/models/layout1.json",
         "nodes/estimator/models/layout2.json",
+        "nodes/estimator/models/lg_hg2_layout1.json",
+        "nodes/estimator/models/lg_hg2_layout2.json",
         "nodes/estimator/models/ekf_cell.json",
         "nodes/plant/data/cell_model.json",
         "nodes/plant/data/udds.csv",

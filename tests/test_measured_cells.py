@@ -328,3 +328,15 @@ def test_the_held_out_table_is_what_the_shipped_models_do():
         for got, want in zip(errs, r["errors"], strict=True):
             assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-9)
             assert got["mape"] == pytest.approx(want["mape"], rel=1e-9)
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data/lg_hg2")
+def test_the_held_out_verdict_follows_from_the_figures():
+    from training.lg_hg2 import verdict
+
+    table = json.loads(RESULTS.read_text())
+    assert verdict(table["rows"]) == table["verdict"]
+    met = {(v["model"], v["temperature_C"]): v["met"] for v in table["verdict"]}
+    assert met[("lg_hg2_layout2", 25.0)]  # the one target set the shipped models meet in full
+    for v in table["verdict"]:  # and both beat the baselines everywhere
+        assert v["mean_rmse"] < min(v["coulomb_mean_rmse"], v["ekf_mean_rmse"])

@@ -47,7 +47,9 @@ OFFSETS_A = (0.03, -0.03)
 TABLE_OFFSETS_A = (-0.03, 0.0, 0.03)
 #: candidate settings per layout: loop time constant [s] and replayed records
 CANDIDATES = tuple(
-    {"loop_tau_s": tau, "synthetic": n} for tau in (300.0, 600.0, 1200.0) for n in (0, 10, 30)
+    {"loop_tau_s": tau, "synthetic": n}
+    for tau in (300.0, 600.0, 1200.0, 2400.0)
+    for n in (0, 10, 30)
 )
 MODELS_DIR = Path(__file__).resolve().parent.parent / "nodes" / "estimator" / "models"
 RESULTS_DIR = Path(__file__).resolve().parent.parent / "docs" / "results"
@@ -99,9 +101,18 @@ def select(data_dir: Path, out: Path, layouts=(1, 2)) -> dict:
     stems = fit_stems()
     dss = {s: load_csv(cycle_path(data_dir, s)) for s in stems}
     result: dict = {"files": stems, "offsets_A": list(OFFSETS_A), "layouts": {}}
+    old = json.loads(out.read_text()) if out.exists() else {}
+    same = old.get("files") == stems and old.get("offsets_A") == list(OFFSETS_A)
     for layout in layouts:
         rows = []
+        done = (
+            old.get("layouts", {}).get(f"layout{layout}", {}).get("candidates", []) if same else []
+        )
         for cand in CANDIDATES:
+            kept = [r for r in done if all(r[k] == v for k, v in cand.items())]
+            if kept:  # a selection run stopped half-way resumes where it was
+                rows.append(kept[0])
+                continue
             t0 = time.perf_counter()
             folds = {}
             for held in stems:
@@ -120,17 +131,23 @@ def select(data_dir: Path, out: Path, layouts=(1, 2)) -> dict:
                 }
             )
             log.info("layout%d %s: mean RMSE %.4f, max %.4f", layout, cand, rmse, mape)
-        best = min(rows, key=lambda r: r["mean_rmse"])
-        result["layouts"][f"layout{layout}"] = {
-            "candidates": rows,
-            "selected": {k: best[k] for k in CANDIDATES[0]},
-        }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists():  # keep the other layouts' selection (layouts may be selected apart)
-        old = json.loads(out.read_text())
-        result["layouts"] = {**old.get("layouts", {}), **result["layouts"]}
-    out.write_text(json.dumps(result, indent=1) + "\n")
+            best = min(rows, key=lambda r: r["mean_rmse"])
+            result["layouts"][f"layout{layout}"] = {
+                "candidates": rows,
+                "selected": {k: best[k] for k in CANDIDATES[0]},
+            }
+            _write_selection(out, result)  # after every candidate: a stopped run resumes
     return result
+
+
+def _write_selection(out: Path, result: dict) -> None:
+    """Write the selection, keeping the other layouts' (layouts may be selected apart)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        old = json.loads(out.read_text())
+        if old.get("files") == result["files"]:
+            result["layouts"] = {**old.get("layouts", {}), **result["layouts"]}
+    out.write_text(json.dumps(result, indent=1) + "\n")
 
 
 def train_shipped(data_dir: Path, selection: Path, layouts=(1, 2), out_dir: Path = MODELS_DIR):

@@ -23,7 +23,8 @@ and may set ``architecture.current_input`` (``"sample"``, the default, or ``"dt-
 current entering as sampled. The writer uses version 1 for exactly such models (so their
 bytes and checksums do not change) and version 2 for every other one.
 
-The model id is ``layout<N>:<first 8 hex digits of the checksum>``.
+The model id is ``layout<N>:<first 8 hex digits of the checksum>`` (``layout<N>-cell:…`` for a
+cell-level model).
 """
 
 from __future__ import annotations

@@ -297,7 +297,8 @@ class NarxModel:
 
     @property
     def name(self) -> str:
-        return f"layout{self.arch.layout}"
+        """``layout<N>``, ``layout<N>-cell`` for a cell-level model (the id's prefix)."""
+        return f"layout{self.arch.layout}" + ("-cell" if self.level == "cell" else "")
 
     @property
     def model_id(self) -> str:
