@@ -26,8 +26,9 @@ from nodes.errors import UserError
 __all__ = ["add_data_args", "read_data"]
 
 
-def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True) -> None:
-    """The data-file flags; ``sensor``: also the current-sensor error flags."""
+def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True, scale: bool = True) -> None:
+    """The data-file flags; ``sensor``: also the current-sensor error flags; ``scale``: also
+    --scale-to and --cell-capacity-Ah."""
     parser.add_argument(
         "--current-sign",
         choices=CURRENT_SIGNS,
@@ -35,22 +36,23 @@ def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True) -> None:
         help="generic measured CSV only: the sign its current gives a discharge "
         "(default discharge-positive)",
     )
-    parser.add_argument(
-        "--scale-to",
-        choices=("cell", "pack"),
-        default=None,
-        metavar="LEVEL",
-        help="run the file at LEVEL (cell | pack) by the I/Q rule: pack current = cell current x "
-        "25 Ah / cell capacity, pack voltage = 14 x cell voltage",
-    )
-    parser.add_argument(
-        "--cell-capacity-Ah",
-        type=positive_float,
-        default=CELL_CAPACITY_AH,
-        metavar="Q",
-        help=f"cell capacity of --scale-to [Ah] (default {CELL_CAPACITY_AH:g}, the LG 18650HG2's "
-        "C/20 capacity at 25 degC)",
-    )
+    if scale:
+        parser.add_argument(
+            "--scale-to",
+            choices=("cell", "pack"),
+            default=None,
+            metavar="LEVEL",
+            help="run the file at LEVEL (cell | pack) by the I/Q rule: pack current = cell "
+            "current x 25 Ah / cell capacity, pack voltage = 14 x cell voltage",
+        )
+        parser.add_argument(
+            "--cell-capacity-Ah",
+            type=positive_float,
+            default=CELL_CAPACITY_AH,
+            metavar="Q",
+            help=f"cell capacity of --scale-to [Ah] (default {CELL_CAPACITY_AH:g}, the LG "
+            "18650HG2's C/20 capacity at 25 degC)",
+        )
     if sensor:
         parser.add_argument(
             "--current-offset-A",
@@ -82,7 +84,7 @@ def read_data(
     path = args.data if path is None else path
     try:
         ds = require_reference(load_csv(path, args.current_sign), what)
-        if args.scale_to is not None:
+        if getattr(args, "scale_to", None) is not None:
             ds = to_level(ds, args.scale_to, args.cell_capacity_Ah)
         if level is not None:
             ds = require_level(ds, level, what)

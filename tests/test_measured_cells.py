@@ -325,7 +325,9 @@ def test_the_held_out_table_is_what_the_shipped_models_do():
     for r in rows:
         ds = load_csv(cycle_path(SHARED, r["file"]))
         errs = closed_loop_errors(r["model"], ds, table["offsets_A"])
-        for got, want in zip(errs, r["errors"], strict=True):
+        for g in table["gains"]:
+            errs += closed_loop_errors(r["model"], ds, (0.0,), gain=g)
+        for got, want in zip(errs, r["errors"] + r["gain_errors"], strict=True):
             assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-9)
             assert got["mape"] == pytest.approx(want["mape"], rel=1e-9)
 

@@ -182,6 +182,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="torch threads (default 1; more threads sum in another order)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from nodes.datainput import add_data_args
+
+    add_data_args(parser, sensor=False, scale=False)
 
 
 def train_command(args: argparse.Namespace) -> str:
@@ -191,6 +194,8 @@ def train_command(args: argparse.Namespace) -> str:
     cmd = f"soc-hil train --layout {args.layout} --data {names} --seed {args.seed}"
     if args.synthetic is not None:
         cmd += f" --synthetic {args.synthetic}"
+    if args.current_sign:
+        cmd += f" --current-sign {args.current_sign}"
     if args.method != "structured":
         cmd += f" --method {args.method}"
     if args.no_temperature:
@@ -234,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     dss = []
     for path in args.data:
         try:
-            dss.append(require_reference(load_csv(path), "soc-hil train"))
+            dss.append(require_reference(load_csv(path, args.current_sign), "soc-hil train"))
         except ValueError as exc:
             raise UserError(f"bad --data: {exc}") from None
     levels = {d.level for d in dss}

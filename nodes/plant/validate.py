@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nodes.datainput import add_data_args
 from nodes.dataset import Dataset
 
 __all__ = ["validate_plant", "configure", "run"]
@@ -147,6 +148,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "the paper's Table 1 (279 K/W, 2000 s)",
     )
     parser.add_argument("--no-figure", action="store_true", help="no figure")
+    add_data_args(parser, sensor=False, scale=False)
     parser.add_argument(
         "--json",
         action="store_true",
@@ -158,13 +160,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from nodes.dataset import load_csv
-    from nodes.errors import UserError
+    from nodes.datainput import read_data
 
-    try:
-        ds = load_csv(args.data)
-    except ValueError as exc:
-        raise UserError(f"bad --data: {exc}") from None
+    ds = read_data(args, "soc-hil validate-plant")
     from nodes.plant.pack import default_pack_params
 
     res = validate_plant(ds, default_pack_params(thermal=args.thermal), ambient_C=args.ambient_C)
