@@ -248,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
         transport=args.transport,
         models=list(args.layouts),
         datasets={n: str(p) for n, p in files.items()},
+        data_flags=data_flags,
         plant=plant_stats,
     )
     write_summary(out_dir, rows, info)

@@ -470,8 +470,10 @@ def _inline(value: Any) -> str:
 def text_table5(rows: list[SummaryRow]) -> str:
     """The paper's Table 5 as fixed-width text (the demo prints it; the README shows it)."""
     by = {(r.key, r.mode): r for r in rows}
+    wl = max([8, *(len(r.key[0]) for r in rows)])  # measured files have long names
+    wd = max([8, *(len(r.key[1]) for r in rows)])
     head = (
-        f"{'layout':8} {'dataset':8} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
+        f"{'layout':{wl}} {'dataset':{wd}} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
         f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms"
     )
     lines = [head, "-" * len(head)]
@@ -484,7 +486,7 @@ def text_table5(rows: list[SummaryRow]) -> str:
         lost = "-" if hil.lost is None else hil.lost
         late = "-" if hil.late is None else hil.late
         lines.append(
-            f"{key[0]:8} {key[1]:8} {fmt_mspe(sim.mspe):>10} {fmt_pct(sim.mape):>9}"
+            f"{key[0]:{wl}} {key[1]:{wd}} {fmt_mspe(sim.mspe):>10} {fmt_pct(sim.mape):>9}"
             f" {fmt_mspe(hil.mspe):>10} {fmt_pct(hil.mape):>9}"
             f" {fmt_pct(paper.get('mape')):>10}  {str(hil.identical_to_sim):9}"
             f" {lost:>5} {late:>5}  {lat_text}"
