@@ -332,9 +332,7 @@ def _load_lg_hg2(path: Path, header: list[str]) -> Dataset:
 def require_reference(ds: Dataset, what: str) -> Dataset:
     """``ds`` if it has a reference SOC; ``ValueError`` naming the file otherwise."""
     if not np.all(np.isfinite(ds.soc)):
-        raise ValueError(
-            f"{ds.name} has no reference SOC column (soc [-]), and {what} scores against one"
-        )
+        raise ValueError(f"{ds.name} has no reference SOC column (soc [-]), and {what} needs one")
     return ds
 
 
