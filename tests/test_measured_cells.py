@@ -342,3 +342,15 @@ def test_the_held_out_verdict_follows_from_the_figures():
     assert met[("lg_hg2_layout2", 25.0)]  # the one target set the shipped models meet in full
     for v in table["verdict"]:  # and both beat the baselines everywhere
         assert v["mean_rmse"] < min(v["coulomb_mean_rmse"], v["ekf_mean_rmse"])
+
+
+def test_a_cell_runs_recording_names_its_panels_for_the_cell():
+    from nodes.evaluator.recorder import default_blueprint
+
+    def titles(bp) -> list[str]:
+        return [str(v.name) for v in bp.root_container.contents]
+
+    assert "Pack current [A]" in titles(default_blueprint())
+    cell = titles(default_blueprint("cell"))
+    assert "Cell current [A]" in cell and "Cell voltage [V]" in cell
+    assert not any(t.startswith("Pack") for t in cell)

@@ -371,6 +371,7 @@ class Evaluator:
                 layout=layout,
                 dataset=st.dataset,
                 connect_url=self.rerun_connect,
+                level=st.level,
             )
         return st.recorder
 

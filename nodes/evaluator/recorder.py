@@ -96,14 +96,15 @@ def rrd_path(run_dir: Path, layout: str, dataset: str) -> Path:
     return Path(run_dir) / f"{layout}_{dataset}.rrd"
 
 
-def default_blueprint():
-    """The default blueprint saved in every recording (paper's figure layout, white plots)."""
+def default_blueprint(level: str = "pack"):
+    """The default blueprint saved in every recording (paper's figure layout, white plots);
+    ``level`` "cell" titles the current and voltage panels as the cell's (same entities)."""
     import rerun.blueprint as rrb
     from rerun.blueprint.archetypes import PlotBackground
 
     views = [
         rrb.TimeSeriesView(
-            name=title,
+            name=title.replace("Pack ", "Cell ") if level == "cell" else title,
             origin=origin,
             contents=[f"/{e}" for e in entities],
             background=PlotBackground(color=[255, 255, 255], show_grid=True),
@@ -239,6 +240,8 @@ class RunRecorder:
             (an unreachable viewer costs ~11 s at close; the file is complete regardless).
         min_rows, max_delay_s: hold small batches back until this many samples are pending or
             this many seconds passed since the last send (see :meth:`log_batch`).
+        level: "pack" or "cell": what the run's data is of (a property of the recording; a
+            cell run's ``pack/*`` entities hold the cell's current and voltage).
     """
 
     def __init__(
@@ -252,6 +255,7 @@ class RunRecorder:
         connect_url: str | None = None,
         min_rows: int = DEFAULT_MIN_ROWS,
         max_delay_s: float = DEFAULT_MAX_DELAY_S,
+        level: str = "pack",
     ) -> None:
         import rerun as rr
 
@@ -284,7 +288,7 @@ class RunRecorder:
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = rr.RecordingStream(application_id)
-        blueprint = default_blueprint()
+        blueprint = default_blueprint(level)
         if connect_url:
             self._rec.set_sinks(
                 rr.FileSink(str(self.path)), rr.GrpcSink(connect_url), default_blueprint=blueprint
@@ -294,7 +298,9 @@ class RunRecorder:
         self._rec.send_recording_name(f"{self.layout} {self.dataset}")
         self._rec.send_property(
             "soc_hil",
-            rr.AnyValues(layout=self.layout, dataset=self.dataset, ma_window=int(ma_window)),
+            rr.AnyValues(
+                layout=self.layout, dataset=self.dataset, ma_window=int(ma_window), level=level
+            ),
         )
         for entity, s in SERIES.items():
             self._rec.log(entity, rr.SeriesLines(colors=[s.color], names=[s.label]), static=True)
