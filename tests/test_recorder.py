@@ -109,7 +109,8 @@ def test_closed_file_verifies_and_holds_the_blueprint(tmp_path: Path) -> None:
     assert passed, output
     reader = RrdReader(path)
     assert len(reader.recordings()) == 1
-    assert len(reader.blueprints()) == 1
+    # the live blueprint saved at the start, the finished run's sent at close
+    assert len(reader.blueprints()) == 2
     assert reader.recordings()[0].application_id == "soc-hil"
     assert read_series(path)["soc/reference"][1].size == 1200
 
@@ -230,7 +231,7 @@ def test_small_sends_are_compacted_at_close(tmp_path: Path) -> None:
     assert passed, output
     # 220 x 11 sends were rewritten into a few chunks per series; the data is unchanged.
     assert _chunk_count(sent_each) < 5 * len(SERIES)
-    assert len(RrdReader(sent_each).blueprints()) == 1
+    assert len(RrdReader(sent_each).blueprints()) == 2  # live + finished, compaction keeps both
     a, b = read_series(sent_each), read_series(held_back)
     assert set(a) == set(b) == set(SERIES)
     for entity in SERIES:
@@ -318,3 +319,18 @@ def test_connect_url_streams_to_a_viewer_and_still_writes_the_file(tmp_path: Pat
         np.testing.assert_array_equal(read_series(path)["soc/sim"][1], d["soc_sim"])
     finally:
         server.disconnect()
+
+
+@pytest.mark.timeout(60)
+def test_a_growing_file_holds_the_live_blueprint_and_a_closed_one_the_finished(tmp_path: Path):
+    """Live: plots follow the latest minute; finished (sent at close): the whole run (what the
+    viewer then shows is checked in a real browser, tests/test_viewer_browser.py)."""
+    path = tmp_path / "g.rrd"
+    rec = RunRecorder(path, layout="layout1", dataset="test_b")
+    d = _run(n=600, seed=4)
+    _log_in_batches(rec, d, [300], with_sim=False)
+    rec.flush()
+    assert len(RrdReader(path).blueprints()) == 1  # what a viewer of the growing file reads
+    rec.close()
+    assert len(RrdReader(path).blueprints()) == 2
+    assert verify_rrd(path)[0]

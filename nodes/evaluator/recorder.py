@@ -57,21 +57,29 @@ PURPLE = (148, 103, 189)
 
 @dataclass(frozen=True)
 class Series:
-    """One recorded scalar series: its unit, legend label and line colour (RGB 0..255)."""
+    """One recorded scalar series: its unit, legend label, line colour (RGB 0..255) and width
+    [UI points]."""
 
     unit: str
     label: str
     color: tuple[int, int, int]
     description: str
+    width: float = 1.0
 
 
 #: entity path -> series description. The order is the blueprint's (top to bottom).
 SERIES: dict[str, Series] = {
     "soc/reference": Series("fraction", "reference", BLACK, "true SOC of the plant (0..1)"),
+    # HIL drawn wide, the simulation thin over it (the viewer draws in entity-name order):
+    # where the two are equal, both stay visible
     "soc/sim": Series("fraction", "simulation", RED, "SOC estimated offline (0..1)"),
-    "soc/hil": Series("fraction", "HIL", BLUE, "SOC estimated by the networked estimator (0..1)"),
+    "soc/hil": Series(
+        "fraction", "HIL", BLUE, "SOC estimated by the networked estimator (0..1)", 4.0
+    ),
     "error/sim_abs": Series("fraction", "|ref - sim|", RED, "absolute SOC error, simulation"),
     "error/hil_abs": Series("fraction", "|ref - HIL|", BLUE, "absolute SOC error, HIL"),
+    "error/sim_abs_pct": Series("%", "|ref - sim| [%]", RED, "absolute SOC error, simulation, %"),
+    "error/hil_abs_pct": Series("%", "|ref - HIL| [%]", BLUE, "absolute SOC error, HIL, %", 4.0),
     "pack/current_A": Series("A", "current", GREY, "measured pack current, + = discharge"),
     "pack/current_ma_A": Series("A", "current (moving avg)", BLACK, "trailing mean of current"),
     "pack/voltage_V": Series("V", "voltage", GREY, "measured pack terminal voltage"),
@@ -83,7 +91,7 @@ SERIES: dict[str, Series] = {
 #: blueprint rows: (title, origin entity, entities shown)
 PANELS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("SOC: reference, simulation, HIL", "/soc", ("soc/reference", "soc/sim", "soc/hil")),
-    ("Absolute SOC error", "/error", ("error/sim_abs", "error/hil_abs")),
+    ("Absolute SOC error [%]", "/error", ("error/sim_abs_pct", "error/hil_abs_pct")),
     ("Pack current [A]", "/pack", ("pack/current_A", "pack/current_ma_A")),
     ("Pack voltage [V]", "/pack", ("pack/voltage_V", "pack/voltage_ma_V")),
     ("Cell temperature [degC]", "/cell", ("cell/temperature_C",)),
@@ -96,11 +104,38 @@ def rrd_path(run_dir: Path, layout: str, dataset: str) -> Path:
     return Path(run_dir) / f"{layout}_{dataset}.rrd"
 
 
-def default_blueprint(level: str = "pack"):
-    """The default blueprint saved in every recording (paper's figure layout, white plots);
-    ``level`` "cell" titles the current and voltage panels as the cell's (same entities)."""
+#: the window a live recording's plots follow: the latest minute (and as many samples at 10 Hz)
+LIVE_WINDOW_S = 60.0
+LIVE_WINDOW_SEQ = 600
+
+
+def default_blueprint(level: str = "pack", finished: bool = False):
+    """The blueprint of a recording (paper's figure layout, white plots).
+
+    Live (``finished=False``, saved at the start): the plots follow the latest minute and the
+    time panel follows the newest data. Finished (sent again when the recording is closed, so a
+    viewer opening the file sees it): every plot shows the whole run on both timelines and the
+    time panel is paused. ``level`` "cell" titles the current and voltage panels as the cell's
+    (same entities).
+    """
     import rerun.blueprint as rrb
     from rerun.blueprint.archetypes import PlotBackground
+
+    # what each plot queries (per timeline) and the x range it shows
+    if finished:
+        whole = rrb.TimeRangeBoundary.infinite
+        ranges = [
+            rrb.VisibleTimeRange(TIMELINE_TIME, start=whole(), end=whole()),
+            rrb.VisibleTimeRange(TIMELINE_SEQ, start=whole(), end=whole()),
+        ]
+        x_range = rrb.TimeRange(start=whole(), end=whole())
+    else:
+        rel = rrb.TimeRangeBoundary.cursor_relative
+        ranges = [
+            rrb.VisibleTimeRange(TIMELINE_TIME, start=rel(seconds=-LIVE_WINDOW_S), end=rel()),
+            rrb.VisibleTimeRange(TIMELINE_SEQ, start=rel(seq=-LIVE_WINDOW_SEQ), end=rel()),
+        ]
+        x_range = rrb.TimeRange(start=rel(seconds=-LIVE_WINDOW_S), end=rel())
 
     views = [
         rrb.TimeSeriesView(
@@ -109,6 +144,8 @@ def default_blueprint(level: str = "pack"):
             contents=[f"/{e}" for e in entities],
             background=PlotBackground(color=[255, 255, 255], show_grid=True),
             plot_legend=rrb.PlotLegend(visible=True),
+            time_ranges=ranges,
+            axis_x=rrb.TimeAxis(view_range=x_range),
         )
         for title, origin, entities in PANELS
     ]
@@ -116,8 +153,13 @@ def default_blueprint(level: str = "pack"):
     shares = [3.0, 2.0, 1.5, 1.5, 1.0, 1.0]
     return rrb.Blueprint(
         rrb.Vertical(*views, row_shares=shares),
-        # Follow the newest data, so a viewer opened during a live run sees it advance.
-        rrb.TimePanel(state="collapsed", timeline=TIMELINE_TIME, play_state="following"),
+        # Live: follow the newest data, so a viewer opened during the run sees it advance.
+        rrb.TimePanel(
+            state="collapsed",
+            timeline=TIMELINE_TIME,
+            # finished: at the end of the run, still; live: following the newest data
+            play_state="following",
+        ),
         collapse_panels=False,
     )
 
@@ -268,6 +310,7 @@ class RunRecorder:
         self.path = Path(path)
         self.layout = str(layout)
         self.dataset = str(dataset)
+        self.level = str(level)
         self._lock = threading.RLock()
         self._closed = False
         self._ma_current = TrailingMean(ma_window)
@@ -303,7 +346,11 @@ class RunRecorder:
             ),
         )
         for entity, s in SERIES.items():
-            self._rec.log(entity, rr.SeriesLines(colors=[s.color], names=[s.label]), static=True)
+            self._rec.log(
+                entity,
+                rr.SeriesLines(colors=[s.color], names=[s.label], widths=[s.width]),
+                static=True,
+            )
         _OPEN.add(self)
         _register_exit_hook()
 
@@ -363,7 +410,9 @@ class RunRecorder:
         ok = np.isfinite(ref) & np.isfinite(sim) & ~self._sim_err_done[seq]
         if ok.any():
             self._sim_err_done[seq[ok]] = True
-            self._send("error/sim_abs", seq[ok], time_s[ok], np.abs(ref[ok] - sim[ok]))
+            err = np.abs(ref[ok] - sim[ok])
+            self._send("error/sim_abs", seq[ok], time_s[ok], err)
+            self._send("error/sim_abs_pct", seq[ok], time_s[ok], 100.0 * err)
 
     def log_batch(
         self,
@@ -458,7 +507,9 @@ class RunRecorder:
         self._send_finite("soc/reference", seq, t, ref)
         if "soc_hil" in a:
             self._send_finite("soc/hil", seq, t, a["soc_hil"])
-            self._send_finite("error/hil_abs", seq, t, np.abs(ref - a["soc_hil"]))
+            err = np.abs(ref - a["soc_hil"])
+            self._send_finite("error/hil_abs", seq, t, err)
+            self._send_finite("error/hil_abs_pct", seq, t, 100.0 * err)
         if "soc_sim" in a:
             sim = a["soc_sim"]
             known = np.isfinite(sim)
@@ -518,6 +569,8 @@ class RunRecorder:
                 return
             try:
                 self._drain()
+                # the finished run's blueprint: whole run, paused (see default_blueprint)
+                self._rec.send_blueprint(default_blueprint(self.level, finished=True))
             finally:
                 self._closed = True
                 try:

@@ -4,7 +4,11 @@ RUN is a run folder (recordings/<run>), a run name under the recordings folder, 
 .rrd file; without RUN the newest run is opened. With a display the rerun viewer is started
 on all of the run's .rrd files (one recording per layout x dataset, with the default
 blueprint saved in each); without one, or with --print, the files and the command to open
-them are printed.
+them are printed. With --web the rerun web viewer serves them over HTTP (for hosts without a
+display): the command prints the URL to open in a browser and serves until Ctrl-C.
+
+  soc-hil view --web recordings/RUN                  # http://127.0.0.1:9090/?url=...
+  soc-hil view --web --bind 0.0.0.0 --web-port 8080  # reachable from other hosts
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import sys
 from pathlib import Path
 
 from nodes import paths
+from nodes.argtypes import int_at_least
 from nodes.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -91,6 +96,33 @@ def viewer_command(files: list[Path]) -> list[str]:
     return [exe, *(str(f) for f in files)]
 
 
+def web_url(bind: str, web_port: int, grpc_port: int) -> str:
+    """The browser URL of the web viewer served by :func:`web_command`."""
+    from urllib.parse import quote
+
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
+    proxy = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+    return f"http://{host}:{web_port}/?url={proxy}&renderer=webgl"
+
+
+def web_command(files: list[Path], bind: str, web_port: int, grpc_port: int) -> list[str]:
+    """The rerun command that serves ``files`` to the web viewer (HTTP + a gRPC proxy)."""
+    exe = viewer_command([])[0]
+    return [
+        exe,
+        "--serve-web",
+        "--bind",
+        bind,
+        "--web-viewer-port",
+        str(web_port),
+        "--port",
+        str(grpc_port),
+        "--renderer",
+        "webgl",  # renders everywhere, software rasterisers included
+        *(str(f) for f in files),
+    ]
+
+
 def add_run_args(parser: argparse.ArgumentParser, what: str) -> None:
     """The RUN argument and --recordings, shared by `view` and `report`."""
     parser.add_argument("run", nargs="?", default=None, help=f"{what} (default: newest run)")
@@ -111,6 +143,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="only print the files and the command, do not start the viewer",
     )
+    parser.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the rerun web viewer over HTTP and print its URL (hosts without a display)",
+    )
+    parser.add_argument(
+        "--bind", default="127.0.0.1", help="--web: address to listen on (default 127.0.0.1)"
+    )
+    parser.add_argument(
+        "--web-port", type=int_at_least(1), default=9090, help="--web: HTTP port (default 9090)"
+    )
+    parser.add_argument(
+        "--grpc-port",
+        type=int_at_least(1),
+        default=9876,
+        help="--web: port of the viewer's data proxy (default 9876)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,9 +168,11 @@ def run(args: argparse.Namespace) -> int:
         files = run_files(target)
     except (FileNotFoundError, ValueError) as exc:
         raise UserError(str(exc)) from None
-    cmd = viewer_command(files)
     for f in files:
         print(f)
+    if args.web:
+        return serve_web(files, args.bind, args.web_port, args.grpc_port)
+    cmd = viewer_command(files)
     shown = ["rerun", *cmd[1:]]
     if args.print_only or not has_display():
         if not args.print_only:
@@ -134,4 +185,30 @@ def run(args: argparse.Namespace) -> int:
         cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     print(f"viewer started: {shlex.join(shown)}")
+    return 0
+
+
+def serve_web(files: list[Path], bind: str, web_port: int, grpc_port: int) -> int:
+    """Serve ``files`` to the web viewer until Ctrl-C / SIGTERM (or the server exits)."""
+    import signal
+    import tempfile
+
+    cmd = web_command(files, bind, web_port, grpc_port)
+    log.info("serving the web viewer: %s", shlex.join(cmd))
+    with tempfile.TemporaryFile(mode="w+") as err:  # a pipe could fill up over hours
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        print(f"open {web_url(bind, web_port, grpc_port)}", flush=True)
+        stop = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, lambda *_: proc.terminate())
+        try:
+            rc = proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+            proc.wait(timeout=10)
+            return 0
+        finally:
+            signal.signal(signal.SIGTERM, stop)
+        if rc not in (0, -signal.SIGTERM):
+            err.seek(0)
+            raise UserError(f"the web viewer stopped ({rc}): {err.read()[-500:].strip()}")
     return 0
