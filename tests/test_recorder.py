@@ -322,6 +322,7 @@ def test_connect_url_streams_to_a_viewer_and_still_writes_the_file(tmp_path: Pat
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # a growing file has none yet
 def test_a_growing_file_holds_the_live_blueprint_and_a_closed_one_the_finished(tmp_path: Path):
     """Live: plots follow the latest minute; finished (sent at close): the whole run (what the
     viewer then shows is checked in a real browser, tests/test_viewer_browser.py)."""
