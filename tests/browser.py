@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,7 +20,9 @@ import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["chromium", "free_port", "screenshot_when"]
+from nodes.transport.local import free_tcp_ports
+
+__all__ = ["chromium", "screenshot_when"]
 
 #: flags that let the web viewer's WebGL render on a machine without a GPU
 FLAGS = (
@@ -44,12 +45,6 @@ def chromium() -> str | None:
     return None
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def screenshot_when(
     url: str,
     ready: Callable[[bytes], bool],
@@ -65,7 +60,7 @@ def screenshot_when(
     exe = chromium()
     if exe is None:
         raise FileNotFoundError("no chromium executable")
-    port = free_port()
+    port = free_tcp_ports(["devtools"])["devtools"]
     # chromium's helpers may still write to the profile while it is removed
     with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:
         proc = subprocess.Popen(

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from nodes.evaluator.recorder import BLACK, BLUE, RED, RunRecorder
-from tests.browser import chromium, free_port, screenshot_when
+from nodes.transport.local import free_tcp_ports
+from tests.browser import chromium, screenshot_when
 
 pytest.importorskip("websocket", reason="needs websocket-client (the [test] extra)")
 Image = pytest.importorskip("PIL.Image", reason="needs pillow (with matplotlib, [report])")
@@ -65,7 +66,8 @@ def _coverage(png: bytes) -> dict[str, float]:
 def test_the_web_viewer_shows_the_whole_finished_run(tmp_path):
     rrd = tmp_path / "layout2_test_a.rrd"
     _write_finished_run(rrd)
-    web, grpc = free_port(), free_port()
+    ports = free_tcp_ports(["web", "grpc"])  # bound together: distinct
+    web, grpc = ports["web"], ports["grpc"]
     proc = subprocess.Popen(
         [
             sys.executable,

@@ -33,7 +33,13 @@ import torch
 from nodes.dataset import Dataset, sample_dt_s
 from nodes.estimator.narx import NarxArchitecture, NarxModel, input_series, scale
 from nodes.metrics import soc_metrics
-from training.train import TrainConfig, _fit_structured, _Scaled, run_closed_loop
+from training.train import (
+    TrainConfig,
+    _fit_structured,
+    _Scaled,
+    model_from_theta,
+    run_closed_loop,
+)
 
 __all__ = ["MeasuredConfig", "cell_replays", "train_measured"]
 
@@ -158,19 +164,11 @@ def train_measured(
         arch, recs, recs[: len(measured)], cfg, rng, period, report, coulomb=(a, b)
     )
     report["coulomb"]["capacity_Ah"] = capacity_Ah
-    h, r = arch.hidden, arch.n_regressors
-    i = h * r
     v_all = np.concatenate([d.voltage_V for d in datasets])
-    model = NarxModel(
-        arch=arch,
-        x_min=x_min,
-        x_max=x_max,
-        y_min=y_min,
-        y_max=y_max,
-        W1=theta[:i].reshape(h, r),
-        b1=theta[i : i + h],
-        W2=theta[i + h : i + 2 * h],
-        b2=float(theta[i + 2 * h]),
+    model = model_from_theta(
+        arch,
+        theta,
+        (x_min, x_max, y_min, y_max),
         trained_on={
             "level": "cell",
             "capacity_Ah": round(capacity_Ah, 5),

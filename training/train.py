@@ -72,7 +72,14 @@ from training.closed_loop import Windows, closed_loop, make_windows
 from training.lm import LMConfig, levenberg_marquardt
 from training.narx_torch import flatten, forward, jacobian_analytic, jacobian_torch, nguyen_widrow
 
-__all__ = ["TrainConfig", "Record", "train_narx", "run_closed_loop", "file_sha256"]
+__all__ = [
+    "TrainConfig",
+    "Record",
+    "train_narx",
+    "model_from_theta",
+    "run_closed_loop",
+    "file_sha256",
+]
 
 log = logging.getLogger(__name__)
 
@@ -518,6 +525,26 @@ def _fit(
     return theta
 
 
+def model_from_theta(arch, theta: np.ndarray, scaling: tuple, **fields) -> NarxModel:
+    """The model of flat parameters ``theta`` (:func:`training.narx_torch.flatten` order) with
+    ``scaling`` = (x_min, x_max, y_min, y_max); ``fields``: other NarxModel fields."""
+    x_min, x_max, y_min, y_max = scaling
+    h, r = arch.hidden, arch.n_regressors
+    i = h * r
+    return NarxModel(
+        arch=arch,
+        x_min=x_min,
+        x_max=x_max,
+        y_min=y_min,
+        y_max=y_max,
+        W1=theta[:i].reshape(h, r),
+        b1=theta[i : i + h],
+        W2=theta[i + h : i + 2 * h],
+        b2=float(theta[i + 2 * h]),
+        **fields,
+    )
+
+
 def train_narx(
     arch: NarxArchitecture,
     time_s,
@@ -618,19 +645,7 @@ def train_narx(
         rng_a = rng if attempt == 0 else np.random.default_rng([cfg.seed, attempt])
         report: dict = {}
         theta = _fit(arch, recs, cfg, rng_a, period, y_max - y_min, report, val_recs)
-        h, r = arch.hidden, arch.n_regressors
-        i = h * r
-        model = NarxModel(
-            arch=arch,
-            x_min=x_min,
-            x_max=x_max,
-            y_min=y_min,
-            y_max=y_max,
-            W1=theta[:i].reshape(h, r),
-            b1=theta[i : i + h],
-            W2=theta[i + h : i + 2 * h],
-            b2=float(theta[i + 2 * h]),
-        )
+        model = model_from_theta(arch, theta, (x_min, x_max, y_min, y_max))
         scores = []
         for v_c, t_c in checks:
             est = run_closed_loop(model, record.current_A, v_c, t_c, float(soc[0]))
