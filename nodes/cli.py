@@ -33,6 +33,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("nodes.bench", "measure round-trip latency and lockstep throughput"),
     "report": ("nodes.evaluator.report", "regenerate report.md and figures of a run"),
     "view": ("nodes.evaluator.view", "open a run's recordings in the rerun viewer"),
+    "export": (
+        "nodes.evaluator.export",
+        "write a run's recordings as MDF4 (asammdf), CSV or Parquet files",
+    ),
+    "export-c": ("nodes.estimator.export_c", "generate C99 of an estimator, build and measure it"),
 }
 
 

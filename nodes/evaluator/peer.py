@@ -304,10 +304,11 @@ def score_run(
             st.run_id,
             st.model_id,
         )
-    identical = None
+    identical = max_diff = None
     if sim is not None and received:
         both = np.isfinite(st["est_soc"])
         identical = bool(received == st.samples and np.array_equal(st["est_soc"][both], sim[both]))
+        max_diff = float(np.max(np.abs(st["est_soc"][both] - sim[both])))
     hil = SummaryRow(
         layout,
         st.dataset,
@@ -323,6 +324,7 @@ def score_run(
         run_id=st.run_id,
         model=st.model_id,
         compute_us_p50=percentiles(st["compute_us"])["p50"],
+        max_abs_diff_to_sim=max_diff,
         level=st.level,
     )
     if have_est.any():

@@ -16,7 +16,7 @@ from typing import Any
 
 __all__ = ["SummaryRow", "as_float", "load_summary", "norm_dataset", "norm_layout", "write_summary"]
 
-_HIL_ONLY = ("run_id", "model", "compute_us_p50")
+_HIL_ONLY = ("run_id", "model", "compute_us_p50", "max_abs_diff_to_sim")
 
 
 def norm_layout(name: Any) -> str:
@@ -73,6 +73,9 @@ class SummaryRow:
     run_id: str | None = None
     model: str | None = None
     compute_us_p50: float | None = None
+    #: largest |HIL − simulation| over the estimates received (0.0 when identical); shows how
+    #: close an estimator of another implementation (e.g. generated C) comes to the reference
+    max_abs_diff_to_sim: float | None = None
     #: "pack" or "cell": what the run's data is of (the run message's level)
     level: str = "pack"
     #: filled in by the report from a recording, never written to summary.json
@@ -115,6 +118,7 @@ class SummaryRow:
             run_id=None if d.get("run_id") is None else str(d["run_id"]),
             model=None if d.get("model") is None else str(d["model"]),
             compute_us_p50=as_float(d.get("compute_us_p50")),
+            max_abs_diff_to_sim=as_float(d.get("max_abs_diff_to_sim")),
             level="cell" if d.get("level") == "cell" else "pack",
         )
 
