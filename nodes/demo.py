@@ -6,7 +6,8 @@ UDP with --transport udp), runs both shipped NARX layouts on both datasets (lock
 lets the evaluator rerun the same estimators offline, and prints the paper's Table 5
 (simulation vs HIL, MSPE and MAPE, the paper's figures beside ours). Writes
 ./recordings/<run>/summary.json (8 rows: 2 layouts x 2 datasets x sim/hil), the rerun
-recordings, report.md and figures (with matplotlib); peer logs go to ./recordings/<run>/logs/.
+recordings, report.md and figures (with matplotlib), with --mf4 each recording as MDF4 too; peer
+logs go to ./recordings/<run>/logs/.
 
 Measured files run the same way, at cell level: --datasets names files of --data-dir (NAME.csv,
 or the one NAME*.csv below it), e.g. the LG HG2 drive cycles with a cell-level model. Every
@@ -136,6 +137,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="send only the first N samples of each dataset",
     )
     parser.add_argument("--no-record", action="store_true", help="no rerun recordings")
+    parser.add_argument(
+        "--mf4",
+        action="store_true",
+        help="the evaluator also writes each recording as <layout>_<dataset>.mf4 (MDF4, asammdf)",
+    )
     parser.add_argument("--no-report", action="store_true", help="no report.md / figures")
     parser.add_argument(
         "--low-latency",
@@ -174,6 +180,12 @@ def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     run_pace = args.pace
+    if args.mf4:
+        from nodes.evaluator.export import check_format
+
+        if args.no_record:
+            raise UserError("--mf4 exports the rerun recordings: it cannot go with --no-record")
+        check_format("mf4")
     data_dir = Path(args.data_dir) if args.data_dir else paths.data_dir()
     for name in args.datasets:
         if "/" in name or not name:
@@ -190,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         eval_args += ["--model", m]
     if args.no_record:
         eval_args.append("--no-record")
+    if args.mf4:
+        eval_args.append("--mf4")
     low = ["--low-latency"] if args.low_latency else []
     eval_args += low
     plant_stats: list[dict] = []

@@ -17,6 +17,11 @@ current the estimator sees, never the reference.
   soc-hil evaluate --model layout2 --data data/test_a.csv
   soc-hil evaluate --model ekf --data data/test_b.csv --initial-soc 0.7 --json
   soc-hil evaluate --model lg_hg2_layout2 --data 551_US06_processed.csv --current-offset-A 0.03
+  soc-hil evaluate --model layout2 --data data/test_a.csv --estimates-out layout2_test_a.csv
+
+--estimates-out writes the estimate series with the inputs exactly as the estimator got them
+(current with sensor errors, each sample's dt), so any other implementation (the generated C
+of `soc-hil export-c`: `soc_hil_estimator --replay FILE.csv`) can be compared with it.
 """
 
 from __future__ import annotations
@@ -60,6 +65,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="error band [fraction] of the recovery time (default 0.02)",
     )
     parser.add_argument(
+        "--estimates-out",
+        default=None,
+        metavar="FILE.csv",
+        help="also write the estimate series: time_s, dt_s, current_A (as the estimator saw "
+        "it), voltage_V, temperature_C, soc (reference), soc_estimate",
+    )
+    parser.add_argument(
         "--json",
         action="store_true",
         help="print one JSON object (keys mspe, mape, rmse, mae, samples, …)",
@@ -68,7 +80,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nodes.estimator import make_estimator
-    from nodes.evaluator.offline import evaluate
+    from nodes.evaluator.offline import estimate_series, evaluate, write_estimates
 
     ds = read_data(args, "soc-hil evaluate")
     try:
@@ -80,6 +92,13 @@ def run(args: argparse.Namespace) -> int:
     # anything raised from here on is not the user's mistake
     res = evaluate(est, ds, args.initial_soc, args.tolerance)
     res["data"] = str(args.data)
+    if args.estimates_out:
+        _, soc = estimate_series(make_estimator(args.model, level=ds.level), ds, res["initial_soc"])
+        try:
+            write_estimates(args.estimates_out, ds, soc)
+        except OSError as exc:
+            raise UserError(f"bad --estimates-out {args.estimates_out!r}: {exc}") from None
+        res["estimates_out"] = str(args.estimates_out)
     if args.json:
         print(json.dumps(res))
         return 0

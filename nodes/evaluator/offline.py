@@ -15,7 +15,18 @@ from nodes.estimator import Estimator, make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
 from nodes.metrics import recovery_time_s, soc_metrics
 
-__all__ = ["evaluate", "estimate_series"]
+__all__ = ["evaluate", "estimate_series", "write_estimates", "ESTIMATES_COLUMNS"]
+
+#: columns of :func:`write_estimates` (and what the generated C's --replay reads)
+ESTIMATES_COLUMNS = (
+    "time_s",
+    "dt_s",
+    "current_A",
+    "voltage_V",
+    "temperature_C",
+    "soc",
+    "soc_estimate",
+)
 
 
 def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | None = None):
@@ -70,3 +81,35 @@ def evaluate(
             )
         )
     return out
+
+
+def write_estimates(path, ds: Dataset, soc_estimate) -> None:
+    """Write the estimate series of ``ds`` as CSV (:data:`ESTIMATES_COLUMNS`), atomically.
+
+    ``current_A`` is what the estimator saw (sensor errors included), ``dt_s`` the step it was
+    given (``sample_dt_s``), ``soc`` the reference; floats as Python's shortest round-trip repr,
+    so another implementation replaying the file gets the same inputs bit for bit.
+    """
+    import os
+    from pathlib import Path
+
+    import numpy as np
+
+    est = np.asarray(soc_estimate, dtype=np.float64).reshape(-1)
+    if est.size != ds.n:
+        raise ValueError(f"{est.size} estimates for {ds.n} samples")
+    cols = [
+        ds.time_s,
+        sample_dt_s(ds.time_s),
+        ds.current_A,
+        ds.voltage_V,
+        ds.temperature_C,
+        ds.soc,
+        est,
+    ]
+    rows = zip(*(c.tolist() for c in cols), strict=True)
+    text = ",".join(ESTIMATES_COLUMNS) + "\n" + "".join(",".join(map(repr, r)) + "\n" for r in rows)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

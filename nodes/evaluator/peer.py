@@ -10,7 +10,9 @@ run (framed by the plant's ``run`` start/end messages) it
 - runs the same estimator offline over the measurements it received ("simulation") and checks
   whether every HIL estimate equals it bit for bit;
 - writes a rerun recording (``<layout>_<dataset>.rrd``) live, in batches, and appends a "sim" and
-  a "hil" row to ``summary.json``.
+  a "hil" row to ``summary.json``;
+- with --mf4, also writes the finished recording as ``<layout>_<dataset>.mf4`` (ASAM MDF4, as
+  ``soc-hil export`` does) beside it.
 
 It ends after --runs runs (default: when the plant announces the end of one), or on
 Ctrl-C/SIGTERM, finishing the recordings and the summary with everything it has.
@@ -344,7 +346,10 @@ class Evaluator:
         *,
         record: bool = True,
         rerun_connect: str | None = None,
+        mf4: bool = False,
     ) -> None:
+        if mf4 and not record:
+            raise ValueError("mf4 export needs the recording (record=True)")
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.collector = Collector()
@@ -352,6 +357,7 @@ class Evaluator:
         self.transport_name = transport_name
         self.record = record
         self.rerun_connect = rerun_connect
+        self.mf4 = mf4
         self.runs: list[SummaryRow] = []
         self.info: dict = {}
         self.runs_done = 0
@@ -409,6 +415,8 @@ class Evaluator:
         self.runs.extend(rows)
         self.runs_done += 1
         self.write_summary()
+        if self.mf4 and st.recorder is not None:
+            self.export_mf4(st.recorder.path)
         hil = rows[-1]
         log.info(
             "run %s scored: %s %s mape=%s received=%d lost=%d",
@@ -422,6 +430,17 @@ class Evaluator:
 
     def write_summary(self) -> Path:
         return write_summary(self.out_dir, self.runs, self.info)
+
+    def export_mf4(self, rrd: Path) -> None:
+        """Write the closed recording ``rrd`` as MDF4 beside it (a failure is logged: the
+        recording and the summary are already complete, and other runs still finish)."""
+        from nodes.evaluator.export import export_recording
+
+        try:
+            for path in export_recording(rrd, "mf4", info=self.info, rows=self.runs):
+                log.info("MDF4 written: %s", path)
+        except Exception:
+            log.exception("no MDF4 of %s", rrd)
 
     def poll(self, stopping: bool = False) -> None:
         now = time.monotonic()
@@ -455,6 +474,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "default: the shipped layouts, coulomb and ekf)",
     )
     parser.add_argument("--no-record", action="store_true", help="no rerun recordings")
+    parser.add_argument(
+        "--mf4",
+        action="store_true",
+        help="also write each finished recording as <layout>_<dataset>.mf4 (MDF4, needs "
+        "asammdf), on Ctrl-C/SIGTERM too",
+    )
     parser.add_argument(
         "--rerun-connect",
         default=None,
@@ -511,6 +536,12 @@ def run(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model: {exc}") from None
+    if args.mf4:
+        from nodes.evaluator.export import check_format
+
+        if args.no_record:
+            raise UserError("--mf4 exports the rerun recordings: it cannot go with --no-record")
+        check_format("mf4")
     out_dir = Path(args.out) if args.out else paths.new_run_dir()
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="evaluator") as transport:
@@ -520,6 +551,7 @@ def run(args: argparse.Namespace) -> int:
             transport.name,
             record=not args.no_record,
             rerun_connect=args.rerun_connect,
+            mf4=args.mf4,
         )
         serve(transport, ev, stop, args.runs, args.ready_file)
     print(out_dir)

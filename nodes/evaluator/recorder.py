@@ -696,7 +696,8 @@ def verify_rrd(path: Path, *, timeout_s: float = 60.0) -> tuple[bool, str]:
 
 
 def read_properties(path: Path) -> dict[str, object]:
-    """The ``layout``, ``dataset`` and ``ma_window`` stored in a recording (empty if absent)."""
+    """The ``layout``, ``dataset``, ``ma_window`` and ``level`` stored in a recording (empty if
+    absent)."""
     from rerun.chunk import RrdReader
 
     props: dict[str, object] = {}
@@ -706,7 +707,7 @@ def read_properties(path: Path) -> dict[str, object]:
         batch = chunk.to_record_batch()
         for name in batch.schema.names:
             key = name.rsplit(":", 1)[-1]
-            if key in ("layout", "dataset", "ma_window"):
+            if key in ("layout", "dataset", "ma_window", "level"):
                 col = batch.column(name).flatten().to_pylist()
                 if col:
                     props[key] = col[-1]
