@@ -20,6 +20,9 @@ Examples:
   soc-hil demo --pace 50x --layouts layout2 --datasets test_b
   soc-hil demo --data-dir ../shared/data/lg_hg2 --datasets 551_US06 567_US06 \
       --layouts lg_hg2_layout2 --current-offset-A 0.03
+  soc-hil export-c --model layout2 --out build/c_layout2
+  soc-hil demo --transport udp --layouts layout2 \
+      --estimator-program layout2=build/c_layout2/soc_hil_estimator
 """
 
 from __future__ import annotations
@@ -142,6 +145,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="the evaluator also writes each recording as <layout>_<dataset>.mf4 (MDF4, asammdf)",
     )
+    parser.add_argument(
+        "--estimator-program",
+        action="append",
+        default=[],
+        metavar="MODEL=PROGRAM",
+        help="--transport udp: run PROGRAM (a soc_hil_estimator built by soc-hil export-c "
+        "--model MODEL) as the estimator of MODEL instead of soc-hil estimator (repeatable)",
+    )
     parser.add_argument("--no-report", action="store_true", help="no report.md / figures")
     parser.add_argument(
         "--low-latency",
@@ -177,8 +188,42 @@ def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:
     return flags
 
 
+def estimator_programs(args: argparse.Namespace) -> dict[str, Path]:
+    """MODEL -> generated estimator program of --estimator-program, each checked to be built
+    from MODEL (``UserError`` naming the bad entry otherwise)."""
+    from nodes.estimator import make_estimator
+
+    out: dict[str, Path] = {}
+    for item in args.estimator_program:
+        model, sep, prog = item.partition("=")
+        what = f"bad --estimator-program {item!r}"
+        if not sep or not model or not prog:
+            raise UserError(f"{what}: expected MODEL=PROGRAM")
+        if args.transport != "udp":
+            raise UserError(f"{what}: a generated estimator speaks raw UDP: add --transport udp")
+        if model not in args.layouts:
+            raise UserError(f"{what}: {model} is not one of --layouts {' '.join(args.layouts)}")
+        path = Path(prog)
+        try:
+            proc = subprocess.run(
+                [str(path), "--model-id"], capture_output=True, text=True, timeout=10
+            )
+        except OSError as exc:
+            raise UserError(f"{what}: cannot run it: {exc}") from None
+        got = proc.stdout.split()[0] if proc.returncode == 0 and proc.stdout.split() else None
+        try:
+            want = make_estimator(model).model_id
+        except (ValueError, FileNotFoundError) as exc:
+            raise UserError(f"{what}: {exc}") from None
+        if got != want:
+            raise UserError(f"{what}: it is the estimator {got or '?'}, not {want}")
+        out[model] = path.resolve()
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    programs = estimator_programs(args)
     run_pace = args.pace
     if args.mf4:
         from nodes.evaluator.export import check_format
@@ -211,11 +256,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         evaluator.wait_ready()
         for layout in args.layouts:
-            estimator = Peer(
-                "estimator",
-                ["--model", layout, *low, *rig.args("estimator", fresh_port=True)],
-                log_dir=logs,
-            )
+            if layout in programs:  # the generated C (same UDP options)
+                estimator = Peer(
+                    "estimator",
+                    rig.args("estimator"),
+                    log_dir=logs,
+                    program=[str(programs[layout])],
+                )
+            else:
+                estimator = Peer(
+                    "estimator",
+                    ["--model", layout, *low, *rig.args("estimator", fresh_port=True)],
+                    log_dir=logs,
+                )
             try:
                 estimator.wait_ready()
                 for name, path in files.items():

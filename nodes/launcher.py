@@ -27,7 +27,17 @@ log = logging.getLogger(__name__)
 class Peer:
     """One peer process; `stop()` sends SIGTERM and waits, then kills."""
 
-    def __init__(self, role: str, args: list[str], *, log_dir: Path, quiet: bool = True) -> None:
+    def __init__(
+        self,
+        role: str,
+        args: list[str],
+        *,
+        log_dir: Path,
+        quiet: bool = True,
+        program: list[str] | None = None,
+    ) -> None:
+        """``program``: the command to run instead of ``python -m nodes.cli ROLE`` (it must take
+        ``--ready-file``, e.g. the generated C estimator)."""
         self.role = role
         fd, ready = tempfile.mkstemp(prefix=f"soc-hil-{role}-", suffix=".ready")
         os.close(fd)
@@ -35,15 +45,8 @@ class Peer:
         self.ready_file = Path(ready)
         self.log_path = Path(log_dir) / f"{role}-{time.strftime('%H%M%S')}-{os.getpid()}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self.cmd = [
-            sys.executable,
-            "-m",
-            "nodes.cli",
-            role,
-            *args,
-            "--ready-file",
-            str(self.ready_file),
-        ]
+        head = program or [sys.executable, "-m", "nodes.cli", role]
+        self.cmd = [*head, *args, "--ready-file", str(self.ready_file)]
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - lives as long as the process
         log.info("starting %s: %s", role, " ".join(self.cmd))
         # Progress bars of a plant go to our terminal; everything else to its log file.

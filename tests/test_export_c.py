@@ -512,3 +512,30 @@ def test_lockstep_hil_over_udp_with_the_c_estimator(programs, dataset_dir, tmp_p
     assert hil["max_abs_diff_to_sim"] <= 1e-9
     for metric in ("mape", "rmse", "mspe", "mae"):
         assert hil[metric] == pytest.approx(sim[metric], rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.timeout(180)
+def test_demo_runs_the_generated_estimator_in_the_loop(programs, dataset_dir, tmp_path):
+    out = tmp_path / "demo"
+    cmd = [sys.executable, "-m", "nodes.cli", "demo", "--transport", "udp", "--layouts",
+           "layout1", "--estimator-program", f"layout1={programs['layout1']}", "--data-dir",
+           str(dataset_dir), "--limit", "1500", "--out", str(out), "--no-report"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=170)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads((out / "summary.json").read_text())["runs"]
+    hil = [r for r in rows if r["mode"] == "hil"]
+    assert len(hil) == 2
+    for r in hil:
+        assert (r["received"], r["lost"]) == (1500, 0)
+        assert r["max_abs_diff_to_sim"] <= 1e-9
+    # a program of another model is refused before anything starts
+    wrong = [
+        *cmd[:6],
+        "--layouts",
+        "layout2",
+        "--estimator-program",
+        f"layout2={programs['layout1']}",
+    ]
+    proc = subprocess.run(wrong, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "it is the estimator layout1:" in proc.stderr and "not layout2:" in proc.stderr

@@ -272,7 +272,6 @@ def _table5_section(rep: ReportInput) -> list[str]:
         sim = rep.grouped.get(key, {}).get("sim")
         hil = rep.grouped.get(key, {}).get("hil")
         paper = PAPER_TABLE5.get(key, {})
-        ident = hil.identical_to_sim if hil else None
         rows.append(
             [
                 _label_layout(key[0]),
@@ -283,7 +282,7 @@ def _table5_section(rep: ReportInput) -> list[str]:
                 fmt_pct(sim and sim.mape),
                 fmt_pct(hil and hil.mape),
                 fmt_pct(paper.get("mape")),
-                "n/a" if ident is None else ("yes" if ident else "no"),
+                identical_text(hil, "yes", "no"),
             ]
         )
     header = [
@@ -467,6 +466,17 @@ def _inline(value: Any) -> str:
     return f"`{value}`"
 
 
+def identical_text(hil: SummaryRow | None, yes: str, no: str) -> str:
+    """Whether HIL equals the simulation bit for bit; when not, with the largest difference
+    (e.g. ``no (2e-15)``: another implementation of the same model, like the generated C)."""
+    ident = hil.identical_to_sim if hil else None
+    if ident is None:
+        return "n/a"
+    if ident or hil.max_abs_diff_to_sim is None:
+        return yes if ident else no
+    return f"{no} ({hil.max_abs_diff_to_sim:.0e})"
+
+
 def text_table5(rows: list[SummaryRow]) -> str:
     """The paper's Table 5 as fixed-width text (the demo prints it; the README shows it)."""
     by = {(r.key, r.mode): r for r in rows}
@@ -474,7 +484,7 @@ def text_table5(rows: list[SummaryRow]) -> str:
     wd = max([8, *(len(r.key[1]) for r in rows)])
     head = (
         f"{'layout':{wl}} {'dataset':{wd}} {'sim MSPE':>10} {'sim MAPE':>9} {'HIL MSPE':>10} "
-        f"{'HIL MAPE':>9} {'paper MAPE':>10}  identical  lost  late  latency p50/p99 ms"
+        f"{'HIL MAPE':>9} {'paper MAPE':>10}  {'identical':13}  lost  late  latency p50/p99 ms"
     )
     lines = [head, "-" * len(head)]
     empty = SummaryRow("", "", "")
@@ -488,7 +498,7 @@ def text_table5(rows: list[SummaryRow]) -> str:
         lines.append(
             f"{key[0]:{wl}} {key[1]:{wd}} {fmt_mspe(sim.mspe):>10} {fmt_pct(sim.mape):>9}"
             f" {fmt_mspe(hil.mspe):>10} {fmt_pct(hil.mape):>9}"
-            f" {fmt_pct(paper.get('mape')):>10}  {str(hil.identical_to_sim):9}"
+            f" {fmt_pct(paper.get('mape')):>10}  {identical_text(hil, 'True', 'False'):13}"
             f" {lost:>5} {late:>5}  {lat_text}"
         )
     return "\n".join(lines)
