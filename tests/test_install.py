@@ -75,6 +75,9 @@ def test_wheel_holds_every_package_model_and_table(wheel):
         "nodes/estimator/models/lg_hg2_layout1.json",
         "nodes/estimator/models/lg_hg2_layout2.json",
         "nodes/estimator/models/ekf_cell.json",
+        "nodes/estimator/c/main.c",
+        "nodes/estimator/c/wire.c",
+        "nodes/estimator/c/wire.h",
         "nodes/plant/data/cell_model.json",
         "nodes/plant/data/udds.csv",
         "nodes/plant/data/wltc_3b.csv",
@@ -93,6 +96,7 @@ def test_wheel_holds_every_package_model_and_table(wheel):
     assert not any(r.startswith(("torch", "matplotlib")) for r in core), core
     assert any(r.startswith("torch") and 'extra == "train"' in r for r in requires)
     assert any(r.startswith("matplotlib") and 'extra == "report"' in r for r in requires)
+    assert any(r.startswith("asammdf") and 'extra == "report"' in r for r in requires)
     entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     assert "soc-hil = nodes.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()
 
