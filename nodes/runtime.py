@@ -13,6 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
+#: a run whose plant has been silent this long [s] (at least 10 sample periods) is over: the
+#: UDP peers' way to notice a crashed plant (Zenoh peers also see its liveliness token go)
+PLANT_SILENT_S = 5.0
+
+
+def plant_silent_s(sample_period_s: float) -> float:
+    """Seconds of silence after which a run's plant counts as gone."""
+    return max(PLANT_SILENT_S, 10.0 * float(sample_period_s))
+
 
 class StopFlag:
     """Set by SIGINT/SIGTERM (when installed in the main thread) or by `set()`."""

@@ -58,11 +58,16 @@ def test_demo_runs_three_processes_and_matches_simulation(data_dir, tmp_path, tr
         for ds in ("test_a", "test_b")
         for mode in ("sim", "hil")
     }
+    resent = {(p["layout"], p["dataset"]): p["resent"] for p in summary["plant"]}
     for r in rows:
         assert r["samples"] == 3000 and 0 <= r["mape"] < 0.05
         if r["mode"] == "hil":
             assert r["transport"] == transport
-            assert (r["received"], r["lost"], r["duplicates"]) == (3000, 0, 0)
+            assert (r["received"], r["lost"]) == (3000, 0)
+            # over UDP the resend timer's floor is 20 ms: a round trip longer than that on a
+            # busy host is resent, and the estimator's cached answer is a duplicate estimate
+            limit = 0 if transport == "zenoh" else resent[(r["layout"], r["dataset"])]
+            assert r["duplicates"] <= limit
             assert r["identical_to_sim"] is True
     assert "Table 5" in (out / "report.md").read_text()
     ds = load_csv(data_dir / "test_a.csv")

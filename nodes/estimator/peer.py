@@ -7,6 +7,14 @@ reset at each run start, from the run's announced ``initial_soc`` (the BMS's sto
 UDP) is answered again from cache without touching the state; an older one is dropped. A malformed
 or non-finite measurement is counted, logged (rate-limited) and skipped.
 
+A restarted estimator resumes a run in progress. It keeps each rig's state on disk
+(``--state-dir``, default ./recordings/.estimator-state; one ``<rig>.json`` written atomically):
+the run id, the last SOC and its sample, stored every second of run time (at most 50 times a
+second of wall time). The plant announces a run in progress again every second; when such an
+announcement names the run of the stored state, the estimator starts from the stored SOC (what a
+BMS has after a reset), not from the run's initial SOC. A run whose plant is gone (its
+liveliness token over Zenoh; silence for 5 s, or 10 sample periods, over UDP) is ended.
+
 A run is of one level (the ``level`` of its start message: the 48 V pack or one measured cell).
 coulomb and ekf are built for the run's level; a NARX artifact runs only at the level it was
 trained on, and a run of the other level is refused: logged as an error, counted
@@ -24,17 +32,25 @@ import argparse
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from codec.messages import SOC_ESTIMATE_RANGE, Decoder, Estimate, Measurement, RunControl, encode
 from nodes.argtypes import fraction, int_at_least
 from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
 from nodes.estimator.base import check_initial_soc
-from nodes.runtime import CpuLatencyQos, StopFlag, add_low_latency_arg, write_ready_file
+from nodes.runtime import (
+    CpuLatencyQos,
+    StopFlag,
+    add_low_latency_arg,
+    plant_silent_s,
+    write_ready_file,
+)
 from nodes.transport import Transport, add_transport_args, open_transport
 
 log = logging.getLogger(__name__)
@@ -57,6 +73,58 @@ class RigState:
     clipped: int = 0
     refused: int = 0
     refused_run_id: str | None = None
+    resumed: int = 0
+    plant_lost: int = 0
+    last_seen_s: float = 0.0  # monotonic time of the rig's last run or measurement message
+    stored_time_s: float | None = None  # run time of the stored state
+    stored_wall_s: float = 0.0
+
+
+#: the stored state is refreshed every this much run time [s] ...
+STORE_EVERY_S = 1.0
+#: ... but not more often than this wall time [s] (lockstep runs go thousands of samples/s)
+STORE_MIN_WALL_S = 0.02
+STATE_FORMAT = "soc-hil-estimator-state"
+
+
+class StateStore:
+    """Per-rig estimator state on disk: ``DIR/<rig>.json``, replaced atomically."""
+
+    def __init__(self, directory: Path) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+
+    def path(self, rig: str) -> Path:
+        return self.dir / f"{rig}.json"
+
+    def save(self, rig: str, state: dict) -> None:
+        path = self.path(rig)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"format": STATE_FORMAT, **state}))
+        os.replace(tmp, path)
+
+    def load(self, rig: str) -> dict | None:
+        """The stored state of ``rig``, or None (none, or unreadable: logged)."""
+        path = self.path(rig)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            log.warning("stored state %s unreadable (%s): ignored", path, exc)
+            return None
+        ok = (
+            isinstance(d, dict)
+            and d.get("format") == STATE_FORMAT
+            and isinstance(d.get("run_id"), str)
+            and isinstance(d.get("soc"), int | float)
+            and math.isfinite(d["soc"])
+            and 0.0 <= d["soc"] <= 1.0
+        )
+        if not ok:
+            log.warning("stored state %s is not a valid estimator state: ignored", path)
+            return None
+        return d
 
 
 class EstimatorService:
@@ -68,9 +136,12 @@ class EstimatorService:
         initial_soc_override: float | None = None,
         *,
         make: Callable[[str], Estimator] = make_estimator,
+        store: StateStore | None = None,
     ) -> None:
-        """``make(spec, level)`` builds one rig's estimator (tests inject wrappers)."""
+        """``make(spec, level)`` builds one rig's estimator (tests inject wrappers); ``store``
+        keeps each rig's state on disk for a restart (None: nothing stored)."""
         self._model_spec = model_spec
+        self._store = store
         self._make = make
         self._override = (
             None if initial_soc_override is None else check_initial_soc(initial_soc_override)
@@ -120,25 +191,102 @@ class EstimatorService:
             state = self._rig(rig)
             if msg.event == "start":
                 if msg.run_id == state.run_id:
+                    state.last_seen_s = time.monotonic()
                     return  # a repeated announcement
                 if not self._at_level(rig, state, msg):
                     state.run_id = None
                     return
                 soc0 = self._override if self._override is not None else msg.initial_soc
+                stored = self._store.load(rig) if self._store is not None else None
+                resume = (
+                    stored is not None
+                    and stored["run_id"] == msg.run_id
+                    and stored.get("model_id") == state.estimator.model_id
+                )
+                if resume:
+                    soc0 = float(stored["soc"])
                 state.estimator.reset(check_initial_soc(soc0))
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
                 state.last_seq = state.last_time_s = state.last_reply = None
-                log.info(
-                    "rig %s: run %s started (%s, initial SOC %.4f)",
-                    rig,
-                    msg.run_id,
-                    msg.dataset,
-                    soc0,
-                )
+                state.stored_time_s = None
+                state.last_seen_s = time.monotonic()
+                if resume:
+                    state.resumed += 1
+                    log.warning(
+                        "rig %s: run %s resumed from the stored SOC %.4f (sample %s, %.1f s "
+                        "of run time)",
+                        rig,
+                        msg.run_id,
+                        soc0,
+                        stored.get("seq"),
+                        stored.get("time_s", float("nan")),
+                    )
+                else:
+                    log.info(
+                        "rig %s: run %s started (%s, initial SOC %.4f)",
+                        rig,
+                        msg.run_id,
+                        msg.dataset,
+                        soc0,
+                    )
             elif msg.event == "end" and msg.run_id == state.run_id:
+                self._store_state(rig, state, force=True)
                 state.run_id = None
                 self.runs_ended += 1
                 log.info("rig %s: run %s ended after %d estimates", rig, msg.run_id, state.answered)
+
+    def _store_state(self, rig: str, state: RigState, force: bool = False) -> None:
+        """Store the rig's last estimate when a second of run time passed (see module doc)."""
+        if self._store is None or state.run_id is None or state.last_seq is None:
+            return
+        t = state.last_time_s
+        now = time.monotonic()
+        if not force and (
+            (state.stored_time_s is not None and t - state.stored_time_s < STORE_EVERY_S)
+            or now - state.stored_wall_s < STORE_MIN_WALL_S
+        ):
+            return
+        state.stored_time_s, state.stored_wall_s = t, now
+        soc = getattr(state.estimator, "_soc", None)
+        if soc is None or not (math.isfinite(soc) and 0.0 <= soc <= 1.0):
+            return  # nothing a BMS could start from
+        try:
+            self._store.save(
+                rig,
+                {
+                    "rig": rig,
+                    "run_id": state.run_id,
+                    "model_id": state.estimator.model_id,
+                    "seq": state.last_seq,
+                    "time_s": t,
+                    "soc": soc,
+                    "stored_unix_s": time.time(),
+                },
+            )
+        except OSError as exc:
+            log.warning("rig %s: storing the state failed: %s", rig, exc)
+
+    def plant_lost(self, rig: str, why: str) -> None:
+        """End the rig's run: its plant is gone (liveliness, or silence)."""
+        with self._lock:
+            state = self.rigs.get(rig)
+            if state is None or state.run_id is None:
+                return
+            log.warning("rig %s: run %s ended: %s", rig, state.run_id, why)
+            self._store_state(rig, state, force=True)
+            state.run_id = None
+            state.plant_lost += 1
+            self.runs_ended += 1
+
+    def silent_rigs(self, now_s: float) -> list[str]:
+        """Rigs whose run's plant has been silent too long (monotonic ``now_s``)."""
+        with self._lock:
+            return [
+                rig
+                for rig, st in self.rigs.items()
+                if st.run_id is not None
+                and now_s - st.last_seen_s > plant_silent_s(st.sample_period_s)
+            ]
 
     def on_measurement(self, rig: str, payload: bytes) -> bytes | None:
         """The encoded estimate answering `payload`, or None when there is nothing to answer."""
@@ -148,6 +296,7 @@ class EstimatorService:
             if state.run_id is None:
                 state.before_start += 1
                 return None
+            state.last_seen_s = time.monotonic()
             if state.last_seq is not None:
                 if msg.seq == state.last_seq:
                     state.resent += 1
@@ -180,6 +329,7 @@ class EstimatorService:
             )
             state.last_seq, state.last_time_s, state.last_reply = msg.seq, msg.time_s, reply
             state.answered += 1
+            self._store_state(rig, state)
             return reply
 
 
@@ -202,6 +352,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=0,
         metavar="N",
         help="exit after N runs have ended (default 0: run until Ctrl-C/SIGTERM)",
+    )
+    parser.add_argument(
+        "--state-dir",
+        default=None,
+        metavar="DIR",
+        help="where each rig's state is stored for a restart (default: "
+        "./recordings/.estimator-state)",
+    )
+    parser.add_argument(
+        "--no-state", action="store_true", help="store nothing (a restart starts afresh)"
     )
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
@@ -229,17 +389,47 @@ def serve(
         if runs and service.runs_ended >= runs:
             stop.set()
 
+    plant_gone_s: list[float | None] = [None]  # when its liveliness token went
+
+    def on_alive(role: str, alive: bool) -> None:
+        if role == "plant":
+            plant_gone_s[0] = None if alive else time.monotonic()
+
     transport.subscribe("run", on_run)
     transport.subscribe("measurement", on_measurement)
+    transport.watch_alive(on_alive)
     transport.declare_alive("estimator")
     write_ready_file(ready_file)
     while not stop.wait(0.5):
-        pass
+        now = time.monotonic()
+        gone = plant_gone_s[0]
+        # a grace second: a plant that ends normally drops its token right after the end
+        if gone is not None and now - gone > 1.0:
+            plant_gone_s[0] = None
+            service.plant_lost(rig, "its plant left (liveliness token gone)")
+        for silent in service.silent_rigs(now):
+            service.plant_lost(silent, "its plant fell silent")
+        if runs and service.runs_ended >= runs:
+            break
 
 
 def run(args: argparse.Namespace) -> int:
+    from nodes import paths
+
     try:
-        service = EstimatorService(args.model, args.initial_soc)
+        store = (
+            None
+            if args.no_state
+            else StateStore(
+                Path(args.state_dir)
+                if args.state_dir
+                else paths.recordings_dir() / ".estimator-state"
+            )
+        )
+    except OSError as exc:
+        raise UserError(f"bad --state-dir {args.state_dir!r}: {exc}") from None
+    try:
+        service = EstimatorService(args.model, args.initial_soc, store=store)
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model {args.model!r}: {exc}") from None
     stop = StopFlag().install()
@@ -254,6 +444,8 @@ def run(args: argparse.Namespace) -> int:
                 "before_start": s.before_start,
                 "clipped": s.clipped,
                 "refused_runs": s.refused,
+                "resumed": s.resumed,
+                "plant_lost": s.plant_lost,
             }
             for rig, s in service.rigs.items()
         }

@@ -15,13 +15,21 @@ run (framed by the plant's ``run`` start/end messages) it
   ``soc-hil export`` does) beside it.
 
 It ends after --runs runs (default: when the plant announces the end of one), or on
-Ctrl-C/SIGTERM, finishing the recordings and the summary with everything it has.
+Ctrl-C/SIGTERM, finishing the recordings and the summary with everything it has. A run whose
+plant is gone (its liveliness token over Zenoh; silence for 5 s, or 10 sample periods, over UDP)
+is closed as aborted with what it has (``aborted``/``abort_reason`` in summary.json).
+
+An evaluator started (or restarted) while a run is in progress joins it at the plant's next
+announcement (every second) and scores what it sees from then on: the samples before count as
+lost. summary.json is replaced atomically after every run, and the recording of a run is
+readable up to the last batch written even after a kill -9 (it then lacks its footer).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import logging
 import math
 import threading
@@ -43,6 +51,7 @@ from nodes.runtime import (
     StopFlag,
     add_low_latency_arg,
     percentiles,
+    plant_silent_s,
     write_ready_file,
 )
 from nodes.transport import Transport, add_transport_args, open_transport
@@ -53,6 +62,9 @@ log = logging.getLogger(__name__)
 END_GRACE_S = 2.0
 #: samples are recorded once their reference is this old (time for the estimate to arrive)
 RECORD_LAG_S = 0.3
+#: how long after the plant's liveliness token went its run is aborted [s] (its end may still
+#: be on the way)
+PLANT_GONE_GRACE_S = 1.0
 #: how long, and how many, samples that arrive before their run's start are held for it
 EARLY_S = 2.0
 EARLY_MAX = 4096
@@ -103,6 +115,9 @@ class RunState:
     recorded: int = 0  # samples [0, recorded) are in the recording
     recorder: object | None = None
     level: str = "pack"
+    #: why the run was closed without its end message (None: it ended normally)
+    aborted: str | None = None
+    last_seen_s: float = 0.0  # monotonic time of the run's last plant message
 
     def __post_init__(self) -> None:
         for name in (
@@ -142,6 +157,10 @@ class Collector:
         self.finished: list[RunState] = []
         self.orphans = 0  # samples that arrived outside any run
         self._early: collections.deque = collections.deque(maxlen=EARLY_MAX)
+        # runs already closed: a late repeat of their start must not open them again
+        self._closed_ids: collections.deque = collections.deque(maxlen=64)
+        #: when the plant's liveliness token went (None: it is there, or UDP)
+        self.plant_gone_s: float | None = None
 
     def on_run(self, payload: bytes, now_s: float) -> None:
         msg = self._decoders[RunControl].decode(payload)
@@ -149,6 +168,9 @@ class Collector:
             cur = self.current
             if msg.event == "start":
                 if cur is not None and cur.run_id == msg.run_id:
+                    cur.last_seen_s = now_s
+                    return
+                if msg.run_id in self._closed_ids:
                     return
                 if cur is not None:
                     cur.ended_s = cur.ended_s or now_s
@@ -161,6 +183,7 @@ class Collector:
                     msg.initial_soc,
                     now_s,
                     level=msg.level,
+                    last_seen_s=now_s,
                 )
                 log.info("run %s started: %s, %d samples", msg.run_id, msg.dataset, msg.samples)
                 early, self._early = self._early, collections.deque(maxlen=EARLY_MAX)
@@ -171,6 +194,24 @@ class Collector:
                         self.orphans += 1
             elif cur is not None and cur.run_id == msg.run_id and cur.ended_s is None:
                 cur.ended_s = now_s
+
+    def plant_alive(self, alive: bool, now_s: float) -> None:
+        """The plant's liveliness token came (True) or went (False)."""
+        with self._lock:
+            self.plant_gone_s = None if alive else now_s
+
+    def abort(self, reason: str, now_s: float, silent_for_s: float | None = None) -> bool:
+        """Close the current run as aborted (its plant is gone); with ``silent_for_s``, only if
+        it has been silent that long. True if a run was closed."""
+        with self._lock:
+            cur = self.current
+            if cur is None or cur.ended_s is not None:
+                return False
+            if silent_for_s is not None and now_s - cur.last_seen_s <= silent_for_s:
+                return False
+            cur.ended_s, cur.aborted = now_s, reason
+            log.warning("run %s aborted: %s", cur.run_id, reason)
+            return True
 
     def _route(self, apply, filled: str, msg, now_s: float) -> None:
         """Apply ``msg`` to the current run, or hold it for the next (see the class doc)."""
@@ -185,6 +226,8 @@ class Collector:
         if msg.seq >= st.samples:
             st.out_of_range += 1
             return
+        if apply is not self._estimate:
+            st.last_seen_s = now_s
         apply(st, msg, now_s)
 
     @staticmethod
@@ -242,6 +285,7 @@ class Collector:
                 self.finished.append(cur)
                 self.current = None
             done, self.finished = self.finished, []
+            self._closed_ids.extend(st.run_id for st in done)
             return done
 
     def recordable(self, st: RunState, now_s: float) -> slice:
@@ -405,6 +449,8 @@ class Evaluator:
     def finish(self, st: RunState) -> None:
         self.record_pending(st, time.monotonic(), everything=True)
         rows, sim = score_run(st, self.resolver, self.transport_name)
+        if st.aborted:
+            rows = [dataclasses.replace(r, aborted=True, abort_reason=st.aborted) for r in rows]
         if st.recorder is not None:
             if sim is not None:
                 ok = np.isfinite(sim) & np.isfinite(st["time_s"])
@@ -446,6 +492,15 @@ class Evaluator:
         now = time.monotonic()
         cur = self.collector.current
         if cur is not None and not stopping:
+            gone = self.collector.plant_gone_s
+            # a grace second: a plant that ends normally drops its token right after the end
+            if gone is not None and now - gone > PLANT_GONE_GRACE_S:
+                self.collector.abort("its plant left (liveliness token gone)", now)
+            self.collector.abort(
+                f"its plant fell silent for {plant_silent_s(cur.sample_period_s):g} s",
+                now,
+                silent_for_s=plant_silent_s(cur.sample_period_s),
+            )
             self.record_pending(cur, now)
         for st in self.collector.take_finished(now, stopping):
             self.finish(st)
@@ -511,6 +566,12 @@ def serve(
         ("run", c.on_run),
     ):
         transport.subscribe(stream, lambda p, h=handler: h(p, time.monotonic()))
+
+    def on_alive(role: str, alive: bool) -> None:
+        if role == "plant":
+            c.plant_alive(alive, time.monotonic())
+
+    transport.watch_alive(on_alive)
     transport.declare_alive("evaluator")
     write_ready_file(ready_file)
     log.info("evaluator on rig %s over %s, writing %s", transport.rig, transport.name, ev.out_dir)

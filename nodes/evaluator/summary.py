@@ -78,6 +78,9 @@ class SummaryRow:
     max_abs_diff_to_sim: float | None = None
     #: "pack" or "cell": what the run's data is of (the run message's level)
     level: str = "pack"
+    #: the run was closed without its end message: its plant is gone (``abort_reason`` says how)
+    aborted: bool = False
+    abort_reason: str | None = None
     #: filled in by the report from a recording, never written to summary.json
     from_recording: bool = field(default=False, compare=False)
 
@@ -120,6 +123,8 @@ class SummaryRow:
             compute_us_p50=as_float(d.get("compute_us_p50")),
             max_abs_diff_to_sim=as_float(d.get("max_abs_diff_to_sim")),
             level="cell" if d.get("level") == "cell" else "pack",
+            aborted=d.get("aborted") is True,
+            abort_reason=None if d.get("abort_reason") is None else str(d["abort_reason"]),
         )
 
     def with_metrics(self, metrics: dict, **changes) -> SummaryRow:

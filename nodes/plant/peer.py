@@ -7,8 +7,16 @@ the BMS's stored SOC at power-up) and ``end``.
 
 Pacing (--pace): ``realtime`` sends each sample at its time stamp (the paper's HIL: 10 Hz; a
 measured file's own irregular steps), ``Nx`` N times faster, ``lockstep`` sends sample k+1 only
-after the estimate of k arrived (the fastest lossless run; a measurement whose estimate does not
-come within --lockstep-timeout-s is sent again, up to --retries times, then counted as lost).
+after the estimate of k arrived (the fastest lossless run). A measurement whose estimate does
+not come within the resend timeout is sent again, up to --retries times, then counted as lost.
+The resend timeout adapts to the measured round trip as TCP's does (RFC 6298: smoothed round
+trip + 4 x its variation, doubled at each resend of the same sample), between a floor (20 ms
+over UDP, 250 ms over Zenoh, whose links do not lose) and --lockstep-timeout-s, which is also
+the timeout before the first round trip is known.
+
+While a run is in progress the plant announces its start again every second, and at once when an
+estimator appears (Zenoh liveliness): a restarted estimator or evaluator joins the run in
+progress without its original start message.
 
 Examples:
   soc-hil plant --data data/test_a.csv --pace lockstep
@@ -89,6 +97,44 @@ class PlantStats:
         }
 
 
+#: floor of the adaptive lockstep resend timeout per transport [s]: UDP loses datagrams; a
+#: Zenoh link does not (a resend there only covers a restarted peer or router)
+MIN_RESEND_S = {"udp": 0.02, "zenoh": 0.25}
+#: how often a run in progress is announced again [s]
+ANNOUNCE_EVERY_S = 1.0
+
+
+class ResendTimer:
+    """TCP's retransmission timer (RFC 6298) for lockstep: round trips in, timeouts out [s].
+
+    ``timeout(attempt)`` = clamp(SRTT + 4·RTTVAR, floor, ``max_s``) · 2**attempt (capped at
+    ``max_s``); ``max_s`` before the first round trip. Feed only round trips of samples sent
+    once (Karn's rule: an answer to a resent sample is ambiguous). A round trip longer than
+    the timeout (a busy host) causes a resend that was not needed: answered from the
+    estimator's cache, it reaches the evaluator as a duplicate estimate.
+    """
+
+    def __init__(self, min_s: float, max_s: float) -> None:
+        self.min_s = float(min(min_s, max_s))
+        self.max_s = float(max_s)
+        self.srtt_s: float | None = None
+        self.rttvar_s = 0.0
+
+    def update(self, rtt_s: float) -> None:
+        if self.srtt_s is None:
+            self.srtt_s, self.rttvar_s = rtt_s, rtt_s / 2.0
+        else:
+            self.rttvar_s = 0.75 * self.rttvar_s + 0.25 * abs(self.srtt_s - rtt_s)
+            self.srtt_s = 0.875 * self.srtt_s + 0.125 * rtt_s
+
+    def timeout(self, attempt: int = 0) -> float:
+        if self.srtt_s is None:
+            base = self.max_s
+        else:
+            base = min(max(self.srtt_s + 4.0 * self.rttvar_s, self.min_s), self.max_s)
+        return min(base * 2.0 ** min(attempt, 30), self.max_s)
+
+
 class RunSender:
     """Sends one run sample by sample and watches the estimates that answer it.
 
@@ -97,8 +143,12 @@ class RunSender:
     sent from the calling thread on a deadline schedule.
     """
 
-    def __init__(self, transport: Transport, run: Dataset) -> None:
+    def __init__(
+        self, transport: Transport, run: Dataset, timer: ResendTimer | None = None
+    ) -> None:
         self.run = run
+        self.timer = timer or ResendTimer(MIN_RESEND_S.get(transport.name, 0.25), 1.0)
+        self._resent_k = -1  # the last sample sent more than once (Karn's rule)
         self._pub = {s: transport.publisher(s) for s in ("reference", "measurement")}
         self._decoder = Decoder(Estimate)
         self._lock = threading.Lock()
@@ -149,6 +199,8 @@ class RunSender:
             if k >= self.run.n or not math.isnan(self.arrival_s[k]):
                 return
             self.arrival_s[k] = now
+            if self.lockstep and k != self._resent_k:
+                self.timer.update(now - self.sent_s[k])
             if self.lockstep and k == self.sent - 1 and self.sent < self.run.n:
                 self._send(self.sent)
             elif not self.lockstep or k == self.run.n - 1:
@@ -159,25 +211,26 @@ class RunSender:
     def answered(self, k: int) -> bool:
         return not math.isnan(self.arrival_s[k])
 
-    def send_lockstep(self, stop: StopFlag, timeout_s: float, retries: int, bar) -> None:
+    def send_lockstep(self, stop: StopFlag, retries: int, bar) -> None:
         """Send every sample, each after the previous one's estimate. A sample whose estimate
-        has not come `timeout_s` after it was sent is sent again, up to `retries` times, then
-        counted as lost."""
+        has not come within the resend timeout (:class:`ResendTimer`) is sent again, up to
+        `retries` times, then counted as lost."""
         with self._lock:
             self.lockstep = True
             self._send(0)
-            watched, since, attempts = 0, time.monotonic(), 0
+            watched, since, attempts = 0, time.perf_counter(), 0
             while not stop.is_set():
                 last = self.sent - 1
                 if self.sent == self.run.n and self.answered(last):
                     break
-                now = time.monotonic()
+                now = time.perf_counter()
                 if last != watched or self.answered(last):
-                    watched, since, attempts = last, now, 0
-                elif now - since >= timeout_s:
+                    watched, since, attempts = last, self.sent_s[last], 0
+                elif now - since >= self.timer.timeout(attempts):
                     attempts, since = attempts + 1, now
                     if attempts <= retries:
                         self.stats.resent += 1
+                        self._resent_k = last
                         self._pub["measurement"].put(self._last_measurement)
                     else:  # give up on this sample: count it lost and go on
                         self.stats.lost += 1
@@ -185,8 +238,14 @@ class RunSender:
                         if self.sent == self.run.n:
                             break
                         self._send(self.sent)
+                        continue
                 bar.update(self.sent - bar.n)
-                self._progress.wait(min(timeout_s / 4, 0.25))
+                # sleep until the watched sample's deadline, but no longer than a fresh sample's
+                # timeout: one sent meanwhile has its deadline within that (the callback does
+                # not wake us: that would cost a wake-up per sample)
+                base = self.timer.timeout()
+                deadline = since + self.timer.timeout(attempts)
+                self._progress.wait(min(max(deadline - time.perf_counter(), 0.001), base, 0.25))
             self.lockstep = False
 
     def send_paced(self, pace: Pace, stop: StopFlag, bar) -> None:
@@ -205,6 +264,42 @@ class RunSender:
                 self._progress.wait_for(lambda: self.answered(self.sent - 1), timeout_s)
 
 
+class Announcer:
+    """Calls ``announce()`` every ``period_s`` from its own thread, and at once on ``poke()``,
+    until ``stop()`` (which waits for a call in progress)."""
+
+    def __init__(self, announce, period_s: float) -> None:
+        self._announce = announce
+        self._period_s = period_s
+        self._wake = threading.Event()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._loop, name="announce", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def poke(self) -> None:
+        self._wake.set()
+
+    def _loop(self) -> None:
+        while True:
+            self._wake.wait(self._period_s)
+            self._wake.clear()
+            if self._stopped:
+                return
+            try:
+                self._announce()
+            except Exception:  # a closed transport at shutdown: stop announcing
+                log.debug("announcing the run failed", exc_info=True)
+                return
+
+    def stop(self) -> None:
+        self._stopped = True
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+
 def publish_run(
     transport: Transport,
     run: Dataset,
@@ -213,7 +308,7 @@ def publish_run(
     initial_soc: float | None = None,
     run_id: str | None = None,
     lockstep_timeout_s: float = 1.0,
-    retries: int = 5,
+    retries: int = 20,
     wait_s: float = 30.0,
     stop: StopFlag | None = None,
     progress: bool = True,
@@ -224,7 +319,11 @@ def publish_run(
     soc0 = float(run.soc[0]) if initial_soc is None else float(initial_soc)
     run_id = run_id or uuid.uuid4().hex[:12]
     run_pub = transport.publisher("run")
-    sender = RunSender(transport, run)
+    sender = RunSender(
+        transport,
+        run,
+        ResendTimer(MIN_RESEND_S.get(transport.name, 0.25), lockstep_timeout_s),
+    )
     transport.subscribe("estimate", sender.on_estimate)
     transport.declare_alive("plant")
     # A UDP probe needs an answer from every configured listener of a stream, the evaluator's
@@ -264,7 +363,11 @@ def publish_run(
         for _ in range(3 if transport.name == "udp" else 1):
             run_pub.put(encode(msg))
 
+    announcer = Announcer(lambda: control("start", 0), ANNOUNCE_EVERY_S)
+    # a peer that (re)appears hears the run at once (no-op over UDP: the period covers it)
+    transport.watch_alive(lambda role, alive: alive and role == "estimator" and announcer.poke())
     control("start", 0)
+    announcer.start()
     t_start = time.perf_counter()
     bar = tqdm(
         total=run.n,
@@ -276,7 +379,7 @@ def publish_run(
     )
     try:
         if pace.lockstep:
-            sender.send_lockstep(stop, lockstep_timeout_s, retries, bar)
+            sender.send_lockstep(stop, retries, bar)
         else:
             sender.send_paced(pace, stop, bar)
         if stop.is_set():
@@ -286,6 +389,7 @@ def publish_run(
         sender.stats.wall_s = time.perf_counter() - t_start
         # let the last answer arrive before announcing the end
         sender.wait_last(max(lockstep_timeout_s, 4 * run.sample_period_s))
+        announcer.stop()  # before the end: a start after it would open the run again
         control("end", 1)
     stats = sender.stats
     stats.answered = int(np.isfinite(sender.arrival_s).sum())
@@ -293,6 +397,10 @@ def publish_run(
     result.update(
         run_id=run_id, dataset=wire_name(run.name), pace=str(pace), transport=transport.name
     )
+    if pace.lockstep:
+        timer = sender.timer
+        result["resend_timeout_ms"] = 1e3 * timer.timeout()
+        result["srtt_us"] = None if timer.srtt_s is None else 1e6 * timer.srtt_s
     return result
 
 
@@ -352,12 +460,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=1.0,
         metavar="S",
-        help="lockstep: resend a measurement unanswered after S seconds (1.0)",
+        help="lockstep: the resend timeout before a round trip is measured, and its ceiling "
+        "(default 1.0); it adapts to the round trip in between",
     )
     parser.add_argument(
         "--retries",
         type=int_at_least(0),
-        default=5,
+        default=20,
         metavar="N",
         help="lockstep: resends of a measurement before it counts as lost",
     )
