@@ -16,6 +16,9 @@ import numpy as np
 #: a run whose plant has been silent this long [s] (at least 10 sample periods) is over: the
 #: UDP peers' way to notice a crashed plant (Zenoh peers also see its liveliness token go)
 PLANT_SILENT_S = 5.0
+#: how long after the plant's liveliness token went its run is ended [s]: its end message may
+#: still be on the way, and a router restart takes every token away for a second or two
+PLANT_GONE_GRACE_S = 5.0
 
 
 def plant_silent_s(sample_period_s: float) -> float:

@@ -229,3 +229,57 @@ def test_a_killed_evaluator_leaves_its_files_and_a_new_one_joins(peers, dataset_
     sim, hil = rows_of(second)
     assert hil["run_id"] == "run-b" and hil["aborted"] is False
     assert 0 < hil["received"] < 3000 and hil["received"] + hil["lost"] == 3000
+
+
+_ROUTER = """
+import json, sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:" + sys.argv[1]]))
+with zenoh.open(c):
+    print("up", flush=True)
+    time.sleep(3600)
+"""
+
+
+def _router(port: int):
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _ROUTER, str(port)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "up"
+    return proc
+
+
+def test_lockstep_survives_a_router_restart(peers, dataset_dir, tmp_path):
+    """Router and clients: the router is killed mid-run and started again; the clients
+    reconnect by themselves and the lockstep run goes on, losing nothing."""
+    (port,) = free_tcp_ports(("router",)).values()
+    router = _router(port)
+    out, stats = tmp_path / "run", tmp_path / "plant.json"
+    client = ["--transport", "zenoh", "--mode", "client", "--no-multicast-scouting",
+              "--connect", f"tcp/127.0.0.1:{port}"]  # fmt: skip
+    try:
+        ev = peers("evaluator", "--out", out, "--runs", 1, "--model", "layout1", *client)
+        peers("estimator", "--model", "layout1", "--no-state", *client)
+        plant = peers("plant", "--data", dataset_dir / "test_a.csv", "--pace", "lockstep",
+                      "--no-progress", "--stats-json", stats, *client, ready=False)  # fmt: skip
+        wait_for(lambda: (out / "layout1_test_a.rrd").exists(), 60, "the run's recording")
+        time.sleep(1.0)
+        router.kill()
+        router.wait()
+        time.sleep(1.0)
+        router = _router(port)
+        assert plant.wait(150) == 0, plant.tail()
+        assert ev.wait(60) == 0, ev.tail()
+    finally:
+        router.kill()
+        router.wait()
+    _, hil = rows_of(out)
+    plant_stats = json.loads(stats.read_text())
+    assert plant_stats["resent"] > 0  # the outage happened mid-run
+    assert (hil["received"], hil["lost"]) == (18000, 0)
+    assert hil["identical_to_sim"] is True and hil["aborted"] is False

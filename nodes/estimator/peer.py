@@ -13,7 +13,8 @@ the run id, the last SOC and its sample, stored every second of run time (at mos
 second of wall time). The plant announces a run in progress again every second; when such an
 announcement names the run of the stored state, the estimator starts from the stored SOC (what a
 BMS has after a reset), not from the run's initial SOC. A run whose plant is gone (its
-liveliness token over Zenoh; silence for 5 s, or 10 sample periods, over UDP) is ended.
+liveliness token gone for 5 s over Zenoh; silence for 5 s, or 10 sample periods, over
+UDP) is ended.
 
 A run is of one level (the ``level`` of its start message: the 48 V pack or one measured cell).
 coulomb and ekf are built for the run's level; a NARX artifact runs only at the level it was
@@ -45,6 +46,7 @@ from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
 from nodes.estimator.base import check_initial_soc
 from nodes.runtime import (
+    PLANT_GONE_GRACE_S,
     CpuLatencyQos,
     StopFlag,
     add_low_latency_arg,
@@ -403,8 +405,9 @@ def serve(
     while not stop.wait(0.5):
         now = time.monotonic()
         gone = plant_gone_s[0]
-        # a grace second: a plant that ends normally drops its token right after the end
-        if gone is not None and now - gone > 1.0:
+        # a grace time: a plant that ends normally drops its token right after the end, and a
+        # router restart drops every token for a moment
+        if gone is not None and now - gone > PLANT_GONE_GRACE_S:
             plant_gone_s[0] = None
             service.plant_lost(rig, "its plant left (liveliness token gone)")
         for silent in service.silent_rigs(now):

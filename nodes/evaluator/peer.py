@@ -16,8 +16,9 @@ run (framed by the plant's ``run`` start/end messages) it
 
 It ends after --runs runs (default: when the plant announces the end of one), or on
 Ctrl-C/SIGTERM, finishing the recordings and the summary with everything it has. A run whose
-plant is gone (its liveliness token over Zenoh; silence for 5 s, or 10 sample periods, over UDP)
-is closed as aborted with what it has (``aborted``/``abort_reason`` in summary.json).
+plant is gone (its liveliness token gone for 5 s over Zenoh; silence for 5 s, or 10 sample
+periods, over UDP) is closed as aborted with what it has (``aborted``/``abort_reason`` in
+summary.json).
 
 An evaluator started (or restarted) while a run is in progress joins it at the plant's next
 announcement (every second) and scores what it sees from then on: the samples before count as
@@ -47,6 +48,7 @@ from nodes.estimator import ESTIMATOR_SPECS, make_estimator, run_offline
 from nodes.evaluator.summary import SummaryRow, load_summary, write_summary
 from nodes.metrics import soc_metrics
 from nodes.runtime import (
+    PLANT_GONE_GRACE_S,
     CpuLatencyQos,
     StopFlag,
     add_low_latency_arg,
@@ -62,9 +64,6 @@ log = logging.getLogger(__name__)
 END_GRACE_S = 2.0
 #: samples are recorded once their reference is this old (time for the estimate to arrive)
 RECORD_LAG_S = 0.3
-#: how long after the plant's liveliness token went its run is aborted [s] (its end may still
-#: be on the way)
-PLANT_GONE_GRACE_S = 1.0
 #: how long, and how many, samples that arrive before their run's start are held for it
 EARLY_S = 2.0
 EARLY_MAX = 4096
@@ -493,7 +492,8 @@ class Evaluator:
         cur = self.collector.current
         if cur is not None and not stopping:
             gone = self.collector.plant_gone_s
-            # a grace second: a plant that ends normally drops its token right after the end
+            # a grace time: a plant that ends normally drops its token right after the end,
+            # and a router restart drops every token for a moment
             if gone is not None and now - gone > PLANT_GONE_GRACE_S:
                 self.collector.abort("its plant left (liveliness token gone)", now)
             self.collector.abort(

@@ -170,6 +170,7 @@ class RunSender:
         self.lockstep = False
         self.stats = PlantStats(samples=run.n)
         self._last_measurement = b""
+        self._last_reference = b""
         self._next: tuple[int, bytes, bytes] | None = None
 
     def _encode(self, k: int) -> tuple[int, bytes, bytes]:
@@ -183,8 +184,8 @@ class RunSender:
     def _send(self, k: int) -> None:
         # The frames of sample k were encoded while k-1 was in flight: off the round trip.
         frames = self._next if self._next is not None and self._next[0] == k else self._encode(k)
-        _, reference, self._last_measurement = frames
-        self._pub["reference"].put(reference)
+        _, self._last_reference, self._last_measurement = frames
+        self._pub["reference"].put(self._last_reference)
         self.sent_s[k] = time.perf_counter()
         self._pub["measurement"].put(self._last_measurement)
         self.sent = k + 1
@@ -231,6 +232,9 @@ class RunSender:
                     if attempts <= retries:
                         self.stats.resent += 1
                         self._resent_k = last
+                        # the reference too: a router restart may have lost both (the
+                        # evaluator keeps the first of each)
+                        self._pub["reference"].put(self._last_reference)
                         self._pub["measurement"].put(self._last_measurement)
                     else:  # give up on this sample: count it lost and go on
                         self.stats.lost += 1
