@@ -37,6 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "nodes.evaluator.export",
         "write a run's recordings as MDF4 (asammdf), CSV or Parquet files",
     ),
+    "certs": ("nodes.transport.certs", "write a CA and one certificate per role (mutual TLS)"),
+    "router": ("nodes.transport.router", "run a Zenoh router (mutual TLS, access control by role)"),
     "relay": ("nodes.relay", "an impairing UDP relay (drop, duplicate, reorder, delay; seeded)"),
     "export-c": ("nodes.estimator.export_c", "generate C99 of an estimator, build and measure it"),
 }

@@ -491,7 +491,8 @@ def test_lockstep_hil_over_udp_with_the_c_estimator(programs, dataset_dir, tmp_p
             time.sleep(0.05)
         plant = subprocess.run(
             [sys.executable, "-m", "nodes.cli", "plant", "--data", str(dataset_dir / "test_a.csv"),
-             "--pace", "lockstep", "--limit", "2000", "--no-progress", *udp],
+             "--pace", "lockstep", "--limit", "2000", "--no-progress",
+             "--stats-json", str(tmp_path / "plant.json"), *udp],
             capture_output=True, text=True, timeout=120, env=env,
         )  # fmt: skip
         assert plant.returncode == 0, plant.stderr[-2000:]
@@ -507,7 +508,9 @@ def test_lockstep_hil_over_udp_with_the_c_estimator(programs, dataset_dir, tmp_p
     rows = json.loads((out / "summary.json").read_text())["runs"]
     sim = next(r for r in rows if r["mode"] == "sim")
     hil = next(r for r in rows if r["mode"] == "hil")
-    assert (hil["received"], hil["lost"], hil["duplicates"]) == (2000, 0, 0)
+    assert (hil["received"], hil["lost"]) == (2000, 0)
+    # a round trip over the 20 ms resend floor on a busy host comes back as a duplicate
+    assert hil["duplicates"] <= json.loads((tmp_path / "plant.json").read_text())["resent"]
     assert hil["model"] == make_estimator("layout2").model_id
     assert hil["max_abs_diff_to_sim"] <= 1e-9
     for metric in ("mape", "rmse", "mspe", "mae"):

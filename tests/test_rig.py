@@ -74,11 +74,13 @@ def offline(run, model="coulomb"):
     )
 
 
-def check_lossless(summary, run, model="coulomb"):
+def check_lossless(summary, run, model="coulomb", resent=0):
+    """``resent``: the plant's lockstep resends; each may come back as a duplicate estimate
+    (a round trip over the resend timeout on a busy host)."""
     rows = {r["mode"]: r for r in summary["runs"]}
     assert set(rows) == {"sim", "hil"}
     hil, sim = rows["hil"], rows["sim"]
-    assert hil["received"] == run.n and hil["lost"] == 0 and hil["duplicates"] == 0
+    assert hil["received"] == run.n and hil["lost"] == 0 and hil["duplicates"] <= resent
     assert hil["identical_to_sim"] is True
     expected = soc_metrics(run.soc, offline(run, model))
     for key in ("mspe", "mape", "rmse", "mae"):
@@ -98,7 +100,7 @@ def test_lockstep_over_zenoh_is_lossless_and_identical_to_simulation(
     stats = peers.plant(run)
     summary = peers.finish()
     assert stats["answered"] == run.n and stats["lost"] == 0
-    check_lossless(summary, run)
+    check_lossless(summary, run, resent=stats["resent"])
 
 
 @pytest.mark.timeout(60)
@@ -111,7 +113,7 @@ def test_lockstep_over_udp_is_lossless_and_identical_to_simulation(
     stats = peers.plant(run)
     summary = peers.finish()
     assert stats["answered"] == run.n
-    check_lossless(summary, run)
+    check_lossless(summary, run, resent=stats["resent"])
 
 
 @pytest.mark.timeout(60)

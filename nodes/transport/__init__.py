@@ -10,7 +10,9 @@ Open one for a role from parsed options and use it as a context manager::
         t.wait_for_subscribers("estimate", timeout_s=10)
         pub.put(codec.encode(msg))
 
-Zenoh is imported only when a Zenoh transport is opened.
+Zenoh is imported only when a Zenoh transport is opened. Security (mutual TLS through a router
+with access control, user/password, HMAC-tagged UDP): `nodes.transport.security`,
+`nodes.transport.certs`, `nodes.transport.router` and docs/transports.md, "Security".
 """
 
 from nodes.transport.base import Publisher, StreamCounters, Transport

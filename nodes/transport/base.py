@@ -30,6 +30,7 @@ class StreamCounters:
     strangers: int = 0  #: UDP: datagrams from a source not among the configured peers, dropped
     superseded: int = 0  #: latest_only: dropped because a newer payload arrived first
     probes: int = 0  #: UDP: subscriber probes answered (see `wait_for_subscribers`)
+    bad_tag: int = 0  #: UDP with a key: datagrams with a missing or wrong HMAC tag, dropped
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)

@@ -3,11 +3,17 @@
 Zenoh options follow zenoh-python's examples (``--mode``, ``--connect``, ``--listen``, a config
 file); UDP options name one socket address per stream (``STREAM=HOST:PORT``). Defaults for a
 one-machine run on 127.0.0.1 are in `udp_defaults`.
+
+Security (docs/transports.md, "Security"): ``--secure DIR`` makes a Zenoh peer a mutual-TLS
+client of a secured router (``soc-hil router``) with the role's certificate from DIR;
+``--usrpwd-file FILE`` adds Zenoh user/password authentication; ``--udp-key-file FILE`` tags
+every UDP datagram with an HMAC-SHA256 of a shared key (UDP has no other authentication).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -126,12 +132,28 @@ def add_transport_args(parser: argparse.ArgumentParser) -> None:
         help="zenoh: do not discover peers by UDP multicast (use --connect)",
     )
     g.add_argument(
+        "--secure",
+        metavar="DIR",
+        default=None,
+        help="zenoh: mutual TLS as a client of a secured router (soc-hil router): "
+        "DIR/ca.pem, DIR/ROLE.pem, DIR/ROLE-key.pem from soc-hil certs; only "
+        "--connect tls/HOST:PORT, implies --mode client, no scouting",
+    )
+    g.add_argument(
+        "--usrpwd-file",
+        metavar="FILE",
+        default=None,
+        help="zenoh: user/password authentication; FILE holds one line USER:PASSWORD "
+        "(USER = the role for the router's access control). Encrypted only over tls/",
+    )
+    g.add_argument(
         "--udp-listen",
         action="append",
         default=[],
         metavar="STREAM=HOST:PORT",
         help="udp: local address of a stream's socket (repeatable; replaces the "
-        "role's default for that stream)",
+        "role's default for that stream). Raw UDP has no authentication and no "
+        "encryption: see --udp-key-file",
     )
     g.add_argument(
         "--udp-peer",
@@ -139,7 +161,8 @@ def add_transport_args(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="STREAM=HOST:PORT",
         help="udp: remote address of a stream: where it is sent, or (for a received "
-        "stream) whom it is accepted from, PORT 0 = any port (repeatable)",
+        "stream) whom it is accepted from, PORT 0 = any port (repeatable). This source "
+        "filter is no authentication: addresses are easy to spoof",
     )
     g.add_argument(
         "--udp-port-base",
@@ -149,22 +172,63 @@ def add_transport_args(parser: argparse.ArgumentParser) -> None:
         help="udp: first port of the one-machine defaults on "
         "127.0.0.1 (default: %(default)s; uses PORT..PORT+20)",
     )
+    g.add_argument(
+        "--udp-key-file",
+        metavar="FILE",
+        default=None,
+        help="udp: shared secret (the file's bytes without surrounding whitespace, at "
+        "least 16; the same on every peer): each datagram gets an HMAC-SHA256 tag and "
+        "untagged or wrongly tagged ones are dropped. Authenticates, does not encrypt",
+    )
 
 
-def zenoh_config_from_args(args: argparse.Namespace, **overrides: Any):
-    """The typed `zenoh.Config` described by the parsed options."""
+def zenoh_config_from_args(args: argparse.Namespace, role: str | None = None, **overrides: Any):
+    """The typed `zenoh.Config` described by the parsed options (`role` picks the certificate
+    of ``--secure``; ValueError/FileNotFoundError naming a bad option or file)."""
+    from nodes.transport.security import (
+        check_tls_endpoints,
+        client_security_dict,
+        endpoint_list,
+    )
     from nodes.transport.zenoh import zenoh_config
 
+    secure = getattr(args, "secure", None)
+    usrpwd = getattr(args, "usrpwd_file", None)
+    mode = getattr(args, "mode", None)
+    listen = getattr(args, "listen", ()) or ()
+    if secure is not None:
+        if mode not in (None, "client"):
+            raise ValueError(
+                f"--mode {mode} with --secure: a secured peer is a client of the router "
+                "(a direct peer-to-peer link would bypass the router's access control)"
+            )
+        if listen:
+            raise ValueError(
+                f"--listen {listen[0]} with --secure: a secured peer is a client and listens "
+                "on nothing (it connects to the router)"
+            )
+        mode = "client"
     kwargs: dict[str, Any] = dict(
-        mode=getattr(args, "mode", None)
-        or (None if getattr(args, "zenoh_config", None) else "peer"),
+        mode=mode or (None if getattr(args, "zenoh_config", None) else "peer"),
         connect=getattr(args, "connect", ()) or (),
-        listen=getattr(args, "listen", ()) or (),
+        listen=listen,
         config_file=getattr(args, "zenoh_config", None),
         multicast_scouting=False if getattr(args, "no_multicast_scouting", False) else None,
     )
     kwargs.update(overrides)
-    return zenoh_config(**kwargs)
+    conf = zenoh_config(**kwargs)
+    if secure is None and usrpwd is None:
+        return conf
+    if role is None:
+        raise ValueError("--secure/--usrpwd-file need the peer's role")
+    for path, value in client_security_dict(role, secure_dir=secure, usrpwd_file=usrpwd).items():
+        conf.insert_json5(path, json.dumps(value))
+    if secure is not None:
+        endpoints = endpoint_list(json.loads(conf.get_json("connect/endpoints")))
+        if not endpoints:
+            raise ValueError("--secure needs --connect tls/ROUTER:PORT (the secured router)")
+        check_tls_endpoints(endpoints, "--connect")
+    return conf
 
 
 def udp_config_from_args(args: argparse.Namespace, role: str):
@@ -195,17 +259,42 @@ def open_transport(args: argparse.Namespace, role: str) -> Transport:
     rig = getattr(args, "rig", DEFAULT_RIG)
     if kind not in TRANSPORTS:
         raise UserError(f"bad --transport {kind!r}: expected one of {', '.join(TRANSPORTS)}")
+    _check_security_options(args, kind)
     try:
         if kind == "zenoh":
             from nodes.transport.zenoh import ZenohTransport
 
-            return ZenohTransport(zenoh_config_from_args(args), rig=rig)
-        from nodes.transport.udp import UdpTransport
+            conf = zenoh_config_from_args(args, role)
+            try:
+                return ZenohTransport(conf, rig=rig)
+            except ValueError as exc:
+                if getattr(args, "secure", None) is None:
+                    raise
+                raise ValueError(
+                    f"{exc} (is the router up? it logs a TLS refusal, e.g. a certificate of "
+                    "another CA or a host missing from its certificate's --hosts)"
+                ) from None
+        from nodes.transport.udp import UdpTransport, read_key_file
 
+        key_file = getattr(args, "udp_key_file", None)
+        key = read_key_file(key_file) if key_file else None
         listen, peers = udp_config_from_args(args, role)
-        return UdpTransport(listen, peers, rig=rig)
+        return UdpTransport(listen, peers, rig=rig, key=key)
     except (ValueError, OSError) as exc:  # a bad address, config file or a port in use
         raise UserError(f"cannot open the {kind} transport: {exc}") from None
+
+
+def _check_security_options(args: argparse.Namespace, kind: str) -> None:
+    """A security option of the other transport is a mistake, not something to ignore."""
+    if kind == "udp":
+        for option in ("secure", "usrpwd_file"):
+            if getattr(args, option, None) is not None:
+                raise UserError(
+                    f"--{option.replace('_', '-')} is for --transport zenoh "
+                    "(UDP: --udp-key-file FILE)"
+                )
+    elif getattr(args, "udp_key_file", None) is not None:
+        raise UserError("--udp-key-file is for --transport udp (Zenoh: --secure DIR)")
 
 
 def transport_args(args: argparse.Namespace) -> list[str]:
@@ -221,6 +310,10 @@ def transport_args(args: argparse.Namespace) -> list[str]:
         out += ["--zenoh-config", args.zenoh_config]
     if args.no_multicast_scouting:
         out.append("--no-multicast-scouting")
+    for option in ("secure", "usrpwd_file", "udp_key_file"):
+        value = getattr(args, option, None)
+        if value is not None:
+            out += [f"--{option.replace('_', '-')}", str(value)]
     for item in args.udp_listen:
         out += ["--udp-listen", item]
     for item in args.udp_peer:

@@ -20,11 +20,23 @@ probes simply makes `wait_for_subscribers` return False at its timeout; sending 
 UDP does not retransmit: a sender that outruns its receiver loses datagrams. Lockstep pacing, or
 sequence numbers checked by the receiver, are the remedy; this transport never blocks on a peer.
 Liveliness does not exist on UDP: `declare_alive` is a no-op and `wait_for_alive` returns True.
+
+**No authentication by default**: anyone who can send from an accepted source address (which is
+easy to spoof on a LAN) can inject messages, and everything travels in clear. With a shared key
+(``key=``, ``--udp-key-file``) every datagram is ``payload || HMAC-SHA256(key, payload)`` (32
+bytes); a keyed receiver drops and counts (``bad_tag``) every datagram whose tag is missing or
+wrong, before the callback. Probes are tagged too (an empty payload and its tag) and a keyed
+receiver answers only tagged probes, so a peer with a wrong or missing key fails its start-up
+wait instead of losing every message. The tag authenticates, it does not encrypt, and it does
+not stop a replay of a recorded datagram within a run (the receivers' ``seq`` checks make old
+samples stale; a probe's tag is constant).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import hmac
 import logging
 import os
 import select
@@ -33,6 +45,7 @@ import threading
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 from codec.keys import DEFAULT_RIG, STREAMS, validate_rig
 from codec.messages import MAX_PAYLOAD_BYTES
@@ -50,6 +63,55 @@ log = logging.getLogger(__name__)
 
 #: receive buffer: room for a burst of ~2000 datagrams while the receiver is busy
 RCVBUF_BYTES = 4 * 1024 * 1024
+#: bytes of the HMAC-SHA256 tag appended to every datagram when a key is set
+TAG_BYTES = 32
+#: shortest accepted key (bytes); see `read_key_file`
+MIN_KEY_BYTES = 16
+#: what a receiver reads per datagram: a full message, its tag, and one byte to see oversize
+RECV_BYTES = MAX_PAYLOAD_BYTES + TAG_BYTES + 1
+
+
+def read_key_file(path: str | os.PathLike) -> bytes:
+    """The shared UDP key: the file's bytes without surrounding whitespace, at least
+    `MIN_KEY_BYTES` (e.g. ``python -c "import secrets; print(secrets.token_hex(32))" > rig.key``:
+    the 64 hex characters are the key). ValueError/FileNotFoundError naming the file."""
+    try:
+        data = Path(path).read_bytes().strip()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--udp-key-file {path}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"--udp-key-file {path}: cannot read: {exc}") from None
+    if len(data) < MIN_KEY_BYTES:
+        raise ValueError(
+            f"--udp-key-file {path}: key of {len(data)} bytes, expected at least {MIN_KEY_BYTES}"
+        )
+    with contextlib.suppress(OSError):
+        if os.stat(path).st_mode & 0o077:
+            log.warning("--udp-key-file %s can be read by others (chmod 600 it)", path)
+    return data
+
+
+class Tagger:
+    """Appends and checks the HMAC-SHA256 tag of one key."""
+
+    def __init__(self, key: bytes) -> None:
+        if len(key) < MIN_KEY_BYTES:
+            raise ValueError(f"UDP key of {len(key)} bytes, expected at least {MIN_KEY_BYTES}")
+        self._key = bytes(key)
+
+    def tag(self, payload: bytes) -> bytes:
+        return hmac.new(self._key, payload, hashlib.sha256).digest()
+
+    def seal(self, payload: bytes) -> bytes:
+        """`payload` followed by its tag."""
+        return payload + self.tag(payload)
+
+    def open(self, data: bytes) -> bytes | None:
+        """The payload of a sealed datagram, or None when its tag is missing or wrong."""
+        if len(data) < TAG_BYTES:
+            return None
+        payload, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
+        return payload if hmac.compare_digest(tag, self.tag(payload)) else None
 
 
 @dataclass(frozen=True)
@@ -103,6 +165,7 @@ class UdpPublisher:
         peers: tuple[Addr, ...],
         counters: StreamCounters,
         limiter: RateLimited,
+        tagger: Tagger | None = None,
     ) -> None:
         self.stream = stream
         self.sock = sock
@@ -110,12 +173,15 @@ class UdpPublisher:
         self._targets = [(p.host, p.port) for p in peers]
         self._counters = counters
         self._limiter = limiter
+        self._tagger = tagger
+        self._probe = tagger.seal(b"") if tagger else b""
 
     def put(self, payload: bytes) -> None:
         check_payload(payload)
+        data = self._tagger.seal(payload) if self._tagger else payload
         for target in self._targets:
             try:
-                self.sock.sendto(payload, target)
+                self.sock.sendto(data, target)
             except OSError as exc:  # e.g. ENOBUFS, no route: UDP is lossy anyway, keep going
                 self._counters.send_errors += 1
                 self._limiter.warning(
@@ -132,17 +198,17 @@ class UdpPublisher:
         while pending:
             for target in pending:
                 with contextlib.suppress(OSError):
-                    self.sock.sendto(b"", target)
+                    self.sock.sendto(self._probe, target)
             wait_until = min(deadline, time.monotonic() + interval)
             while pending:
                 left = wait_until - time.monotonic()
                 if left <= 0 or not select.select([self.sock], [], [], left)[0]:
                     break
                 try:
-                    data, source = self.sock.recvfrom(MAX_PAYLOAD_BYTES + 1)
+                    data, source = self.sock.recvfrom(RECV_BYTES)
                 except OSError:  # ICMP port unreachable etc.: the receiver is not up yet
                     continue
-                if not data:
+                if data == self._probe:  # an answer (tagged like the probe when keyed)
                     src = (source[0], source[1])
                     # a receiver bound to 0.0.0.0 answers from the address the probe reached
                     match = (
@@ -172,12 +238,15 @@ class _Entry:
         peers: tuple[Addr, ...],
         delivery: Delivery,
         slot: LatestSlot | None,
+        tagger: Tagger | None = None,
     ) -> None:
         self.stream = stream
         self.sock = sock
         self.peers = peers
         self.delivery = delivery
         self.slot = slot
+        self.tagger = tagger
+        self.probe_answer = tagger.seal(b"") if tagger else b""
         self.deliver = slot.offer if slot is not None else delivery
         self.priority = _PRIORITY.get(stream, 1)
 
@@ -232,7 +301,7 @@ class _ReceiverLoop:
 
     def _receive(self, entry: _Entry) -> None:
         try:
-            data, source = entry.sock.recvfrom(MAX_PAYLOAD_BYTES + 1)
+            data, source = entry.sock.recvfrom(RECV_BYTES)
         except (BlockingIOError, InterruptedError):
             return
         except OSError as exc:  # e.g. a stale ICMP error: not fatal for a receiver
@@ -249,10 +318,28 @@ class _ReceiverLoop:
                 source[1],
             )
             return
+        if entry.tagger is not None:
+            if len(data) > MAX_PAYLOAD_BYTES + TAG_BYTES:
+                entry.deliver(data)  # counted as oversized (no tag check on a cut datagram)
+                return
+            payload = entry.tagger.open(data)
+            if payload is None:
+                counters.bad_tag += 1
+                self._limiter.warning(
+                    f"{entry.stream}:tag",
+                    "%s: dropped a datagram of %d bytes from %s:%s: missing or wrong tag "
+                    "(check --udp-key-file)",
+                    entry.stream,
+                    len(data),
+                    source[0],
+                    source[1],
+                )
+                return
+            data = payload
         if not data:  # a subscriber probe: answer it
             counters.probes += 1
             with contextlib.suppress(OSError):
-                entry.sock.sendto(b"", source)
+                entry.sock.sendto(entry.probe_answer, source)
             return
         entry.deliver(data)
 
@@ -281,6 +368,8 @@ class UdpTransport:
 
     `listen`: stream -> local address; `peers`: stream -> remote addresses. Sockets of
     subscribed streams are bound in `subscribe`, those of published streams in `publisher`.
+    `key`: shared secret (>= 16 bytes) for the HMAC-SHA256 tag of every datagram; None (the
+    default) keeps the untagged fixed-layout format.
     """
 
     name = "udp"
@@ -290,8 +379,10 @@ class UdpTransport:
         listen: Mapping[str, Addr] | None = None,
         peers: Mapping[str, Iterable[Addr]] | None = None,
         rig: str = DEFAULT_RIG,
+        key: bytes | None = None,
     ) -> None:
         self.rig = validate_rig(rig)  # informative only: UDP streams are told apart by port
+        self._tagger = Tagger(key) if key is not None else None
         self.listen = {check_stream(s): a for s, a in (listen or {}).items()}
         self.peers = {check_stream(s): tuple(a) for s, a in (peers or {}).items()}
         self._counters = {s: StreamCounters() for s in STREAMS}
@@ -369,7 +460,7 @@ class UdpTransport:
                     raise ValueError(f"bad --udp-peer for {stream}: cannot send to {bad[0]}")
                 sock = self._socket(self.listen.get(stream), stream)
                 pub = self._publishers[stream] = UdpPublisher(
-                    stream, sock, peers, self._counters[stream], self._limiter
+                    stream, sock, peers, self._counters[stream], self._limiter, self._tagger
                 )
             return pub
 
@@ -392,7 +483,9 @@ class UdpTransport:
             sock = self._socket(local, stream)
             delivery = Delivery(stream, callback, self._counters[stream], self._limiter)
             slot = LatestSlot(delivery, f"udp-latest-{stream}") if latest_only else None
-            entry = self._receivers[stream] = _Entry(stream, sock, peers, delivery, slot)
+            entry = self._receivers[stream] = _Entry(
+                stream, sock, peers, delivery, slot, self._tagger
+            )
             if self._loop is None:
                 self._loop = _ReceiverLoop(self._limiter)
             self._loop.add(entry)

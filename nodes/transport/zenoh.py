@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import threading
 import weakref
 from collections.abc import Callable, Iterable
@@ -167,7 +168,8 @@ class ZenohTransport:
         try:
             self.session = zenoh.open(config if config is not None else zenoh.Config())
         except Exception as exc:  # e.g. a listen port already in use
-            raise ValueError(f"cannot open zenoh session: {exc}") from None
+            text = re.sub(r" at /\S+\.rs:\d+\.?", "", str(exc)).strip()  # Rust source paths
+            raise ValueError(f"cannot open zenoh session: {text}") from None
         self._lock = threading.Lock()
         self._publishers: dict[str, ZenohPublisher] = {}
         self._counters = {s: StreamCounters() for s in STREAMS}
