@@ -1,5 +1,9 @@
-"""The secured Zenoh rig on loopback: certificates, the router's config and access control, and
-a lockstep run through a mutual-TLS router while strangers try to join and to publish."""
+"""The secured Zenoh rig: certificates, the router's config and access control, and a lockstep
+run through a mutual-TLS router while strangers try to join and to publish, on loopback and, as
+root, with every party on its own network host (`tests.netns`).
+
+The strangers run as processes of their own: ``python -m tests.test_security KIND ...`` (see
+`stranger_main`)."""
 
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ from nodes.transport.security import (  # noqa: E402
 )
 from nodes.transport.zenoh import ZenohTransport  # noqa: E402
 from tests.helpers import Inbox, unique_rig, wait_until  # noqa: E402
+from tests.netns import Hosts, network_hosts  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
@@ -92,17 +97,41 @@ def _secure_args(secrets: Path, endpoint: str, rig: str) -> list[str]:
     return ["--rig", rig, "--secure", str(secrets), "--connect", endpoint]
 
 
+class Parties:
+    """Where the parties of a rig run: all on this machine's loopback (`net` None), or each on
+    its own network host (a `tests.netns.Hosts` with a namespace per party)."""
+
+    def __init__(self, net: Hosts | None = None) -> None:
+        self.net = net
+
+    def host(self, party: str) -> str:
+        return "127.0.0.1" if self.net is None else self.net.ip[party]
+
+    def program(self, party: str) -> list[str] | None:
+        """The `Peer` program of role `party` (None: the default, on this host)."""
+        if self.net is None:
+            return None
+        return [*self.net.prefix(party), sys.executable, "-m", "nodes.cli", party]
+
+    def popen(self, party: str, argv: list[str], **popen_kw) -> subprocess.Popen:
+        if self.net is None:
+            return subprocess.Popen(argv, **popen_kw)
+        return self.net.run(party, argv, **popen_kw)
+
+
 class Router:
     """`soc-hil router` in a subprocess; `stop()` returns its stats JSON and log text."""
 
-    def __init__(self, tmp: Path, args: list[str]) -> None:
+    def __init__(self, tmp: Path, args: list[str], parties: Parties | None = None) -> None:
+        parties = parties or Parties()
         port = free_tcp_ports(["router"])["router"]
-        self.endpoint = f"tls/127.0.0.1:{port}"
+        self.endpoint = f"tls/{parties.host('router')}:{port}"
         self.stats_path = tmp / "router-stats.json"
         self.peer = Peer(
             "router",
             ["--listen", self.endpoint, "--stats-json", str(self.stats_path), *args],
             log_dir=tmp / "logs",
+            program=parties.program("router"),
         )
         self.peer.wait_ready(30)
 
@@ -337,12 +366,115 @@ class Impostor:
         return sent
 
 
+def _stranger_tries(kind: str, secrets: Path, other_ca: Path, endpoint: str) -> dict:
+    """name -> client config of each connection stranger `kind` tries (all must be refused)."""
+    if kind == "no-cert":  # no client certificate, or plain TCP to the TLS port
+        return {
+            "tls without a certificate": _client_conf(
+                endpoint, {"root_ca_certificate": str(secrets / "ca.pem")}
+            ),
+            "plain tcp": _client_conf(f"tcp/{endpoint.removeprefix('tls/')}"),
+        }
+    # another CA's certificate (the router refuses it), and trusting that CA (the client
+    # refuses the router)
+    return {
+        "other CA's certificate": _client_conf(
+            endpoint, _tls(other_ca, "plant", ca=secrets / "ca.pem")
+        ),
+        "other CA's certificate and CA": _client_conf(endpoint, _tls(other_ca, "plant")),
+    }
+
+
+def stranger_main(argv: list[str]) -> int:
+    """A stranger against a running secured rig, as a process of its own (it may then run on
+    a network host of its own): ``no-cert`` and ``other-ca`` try to connect and print
+    ``{"got_in": [tries not refused]}``; ``impostor`` (a valid evaluator certificate) prints
+    ``ready``, publishes until its stdin closes, then prints ``{"matched": ..., "sent": ...}``."""
+    p = argparse.ArgumentParser(prog="python -m tests.test_security")
+    p.add_argument("kind", choices=STRANGERS)
+    p.add_argument("--secrets", type=Path, required=True)
+    p.add_argument("--other-ca", type=Path, required=True)
+    p.add_argument("--connect", required=True)
+    p.add_argument("--rig", required=True)
+    a = p.parse_args(argv)
+    if a.kind == "impostor":
+        impostor = Impostor(a.secrets, a.connect, a.rig, "evaluator").start()
+        print("ready", flush=True)
+        sys.stdin.read()
+        sent = impostor.close()
+        print(json.dumps({"matched": impostor.matched, "sent": sent}), flush=True)
+        return 0
+    tries = _stranger_tries(a.kind, a.secrets, a.other_ca, a.connect)
+    print(json.dumps({"got_in": [name for name, conf in tries.items() if not _refused(conf)]}))
+    return 0
+
+
+#: the strangers of the secured run, each a process (`stranger_main`) and a party of its own
+STRANGERS = ("no-cert", "other-ca", "impostor")
+#: every party of the secured run (each on a network host of its own in the netns variant)
+PARTIES = ("router", "plant", "estimator", "evaluator", *STRANGERS)
+
+
+class Stranger:
+    """`stranger_main` KIND running as party KIND; `result()` ends it (closes its stdin) and
+    returns what it printed last."""
+
+    def __init__(
+        self,
+        parties: Parties,
+        kind: str,
+        secrets: Path,
+        other_ca: Path,
+        ep: str,
+        rig: str,
+        logs: Path,
+    ) -> None:
+        argv = [sys.executable, "-m", "tests.test_security", kind, "--secrets", str(secrets)]
+        argv += ["--other-ca", str(other_ca), "--connect", ep, "--rig", rig]
+        self.log_path = logs / f"stranger-{kind}.log"
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("wb") as log:
+            self.proc = parties.popen(
+                kind, argv, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log
+            )
+
+    def wait_ready(self) -> None:
+        line = self.proc.stdout.readline()
+        assert line == b"ready\n", f"{line!r}: {self.log_path.read_text()[-3000:]}"
+
+    def result(self, timeout_s: float = 60) -> dict:
+        out, _ = self.proc.communicate(timeout=timeout_s)
+        assert self.proc.returncode == 0, self.log_path.read_text()[-3000:]
+        return json.loads(out.decode().strip().splitlines()[-1])
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.communicate()
+
+
+@pytest.fixture(params=["loopback", "netns"])
+def secured_rig(request, tmp_path_factory):
+    """(Parties, certificates, another CA's certificates) of the secured run: all on loopback;
+    or (root only, `tests.netns`) each party on its own network host, the certificates for the
+    router's address (what `soc-hil certs --hosts ROUTER_IP` writes)."""
+    if request.param == "loopback":
+        yield Parties(), request.getfixturevalue("secrets"), request.getfixturevalue("other_ca")
+        return
+    with network_hosts(PARTIES) as net:
+        d = tmp_path_factory.mktemp("netns-secrets")
+        for name in ("secrets", "other-ca"):
+            write_bundle(d / name, [net.ip["router"]], days=2)
+        yield Parties(net), d / "secrets", d / "other-ca"
+
+
 @pytest.mark.timeout(120)
 def test_lockstep_run_through_the_secured_router_ignores_strangers(
-    secrets, other_ca, dataset_dir, tmp_path
+    secured_rig, dataset_dir, tmp_path
 ):
+    parties, secrets, other_ca = secured_rig
     rig, n = unique_rig(), 1500
-    router = Router(tmp_path, ["--secure", str(secrets), "--rig", rig])
+    router = Router(tmp_path, ["--secure", str(secrets), "--rig", rig], parties)
     ep = router.endpoint
     logs, out = tmp_path / "logs", tmp_path / "run"
     peers: list[Peer] = []
@@ -353,20 +485,27 @@ def test_lockstep_run_through_the_secured_router_ignores_strangers(
             "evaluator",
             ["--out", str(out), "--model", "coulomb", "--runs", "1", *sec],
             log_dir=logs,
+            program=parties.program("evaluator"),
         )
         peers.append(ev)
-        est = Peer("estimator", ["--model", "coulomb", *sec], log_dir=logs)
+        est = Peer(
+            "estimator",
+            ["--model", "coulomb", *sec],
+            log_dir=logs,
+            program=parties.program("estimator"),
+        )
         peers.append(est)
         ev.wait_ready()
         est.wait_ready()
         # (a) no client certificate, or plain TCP to the TLS port; (b) another CA's certificate
-        host_port = ep.removeprefix("tls/")
-        assert _refused(_client_conf(ep, {"root_ca_certificate": str(secrets / "ca.pem")}))
-        assert _refused(_client_conf(f"tcp/{host_port}"))
-        assert _refused(_client_conf(ep, _tls(other_ca, "plant", ca=secrets / "ca.pem")))
-        assert _refused(_client_conf(ep, _tls(other_ca, "plant")))
+        refused = [
+            Stranger(parties, kind, secrets, other_ca, ep, rig, logs)
+            for kind in ("no-cert", "other-ca")
+        ]
+        assert [s.result() for s in refused] == [{"got_in": []}] * 2
         # (c) a valid evaluator certificate that publishes measurements, run starts, estimates
-        impostor = Impostor(secrets, ep, rig, "evaluator").start()
+        impostor = Stranger(parties, "impostor", secrets, other_ca, ep, rig, logs)
+        impostor.wait_ready()
         plant = Peer(
             "plant",
             [
@@ -380,15 +519,17 @@ def test_lockstep_run_through_the_secured_router_ignores_strangers(
                 *sec,
             ],
             log_dir=logs,
+            program=parties.program("plant"),
         )
         peers.append(plant)
         assert plant.wait(90) == 0, plant.tail(30)
         assert ev.wait(60) == 0, ev.tail(30)
-        matched, sent = impostor.matched, impostor.close()
+        report = impostor.result()
         impostor = None
+        matched, sent = report["matched"], report["sent"]
     finally:
         if impostor is not None:
-            impostor.close()
+            impostor.kill()
         for p in reversed(peers):
             p.stop()
     stats, router_log = router.stop()
@@ -574,3 +715,7 @@ def test_clients_check_the_routers_name_against_the_endpoint_host(tmp_path):
         assert _refused(_client_conf(f"tls/127.0.0.1:{port}", _tls(d, "plant")))
     finally:
         router.close()
+
+
+if __name__ == "__main__":
+    sys.exit(stranger_main(sys.argv[1:]))
