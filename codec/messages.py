@@ -80,7 +80,12 @@ def _number(lo: float, hi: float):
     def check(name: str, value: Any) -> float:
         v = value if type(value) is float else _scalar(value)
         if isinstance(v, int | float) and not isinstance(v, bool):
-            f = float(v)
+            try:
+                f = float(v)
+            except OverflowError:  # an int beyond the float range: outside any range
+                raise DecodeError(
+                    f"bad `{name}`: {_show(value)} outside [{lo:g}, {hi:g}]"
+                ) from None
             if math.isfinite(f):
                 if lo <= f <= hi:
                     return f

@@ -7,6 +7,7 @@ installed wheel as well as from a checkout). What a run writes goes to the curre
 
 from __future__ import annotations
 
+import os
 import time
 from importlib import resources
 from importlib.resources.abc import Traversable
@@ -67,6 +68,13 @@ def data_dir() -> Path:
 def recordings_dir() -> Path:
     """Default folder of run folders: ``./recordings``."""
     return Path("recordings")
+
+
+def estimator_state_dir() -> Path:
+    """Default folder of the estimator's stored per-rig state:
+    ``$XDG_STATE_HOME/soc-hil/estimator`` (``~/.local/state/soc-hil/estimator``)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "soc-hil" / "estimator"
 
 
 def new_run_dir(root: Path | None = None) -> Path:

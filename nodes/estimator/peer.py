@@ -8,7 +8,8 @@ UDP) is answered again from cache without touching the state; an older one is dr
 or non-finite measurement is counted, logged (rate-limited) and skipped.
 
 A restarted estimator resumes a run in progress. It keeps each rig's state on disk
-(``--state-dir``, default ./recordings/.estimator-state; one ``<rig>.json`` written atomically):
+(``--state-dir``, default ~/.local/state/soc-hil/estimator; one ``<rig>.json`` written
+atomically):
 the run id, the last SOC and its sample, stored every second of run time (at most 50 times a
 second of wall time). The plant announces a run in progress again every second; when such an
 announcement names the run of the stored state, the estimator starts from the stored SOC (what a
@@ -360,7 +361,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="DIR",
         help="where each rig's state is stored for a restart (default: "
-        "./recordings/.estimator-state)",
+        "$XDG_STATE_HOME/soc-hil/estimator, else ~/.local/state/soc-hil/estimator)",
     )
     parser.add_argument(
         "--no-state", action="store_true", help="store nothing (a restart starts afresh)"
@@ -423,11 +424,7 @@ def run(args: argparse.Namespace) -> int:
         store = (
             None
             if args.no_state
-            else StateStore(
-                Path(args.state_dir)
-                if args.state_dir
-                else paths.recordings_dir() / ".estimator-state"
-            )
+            else StateStore(Path(args.state_dir) if args.state_dir else paths.estimator_state_dir())
         )
     except OSError as exc:
         raise UserError(f"bad --state-dir {args.state_dir!r}: {exc}") from None
