@@ -283,3 +283,19 @@ def test_lockstep_survives_a_router_restart(peers, dataset_dir, tmp_path):
     assert plant_stats["resent"] > 0  # the outage happened mid-run
     assert (hil["received"], hil["lost"]) == (18000, 0)
     assert hil["identical_to_sim"] is True and hil["aborted"] is False
+
+
+@pytest.mark.timeout(10)
+def test_resend_timer_follows_the_round_trip():
+    from nodes.plant.peer import ResendTimer
+
+    t = ResendTimer(0.02, 1.0)
+    assert t.timeout() == 1.0  # before any round trip
+    for _ in range(50):
+        t.update(0.001)  # a fast link: the floor
+    assert t.timeout() == 0.02 and t.timeout(1) == 0.04 and t.timeout(10) == 1.0
+    for _ in range(200):
+        t.update(0.0217)  # a slow, steady estimator: never just above its round trip
+    assert 2 * 0.0217 * 0.99 <= t.timeout() <= 0.06
+    t.update(0.5)  # a spike widens it at once
+    assert t.timeout() > 0.5

@@ -10,9 +10,9 @@ measured file's own irregular steps), ``Nx`` N times faster, ``lockstep`` sends 
 after the estimate of k arrived (the fastest lossless run). A measurement whose estimate does
 not come within the resend timeout is sent again, up to --retries times, then counted as lost.
 The resend timeout adapts to the measured round trip as TCP's does (RFC 6298: smoothed round
-trip + 4 x its variation, doubled at each resend of the same sample), between a floor (20 ms
-over UDP, 250 ms over Zenoh, whose links do not lose) and --lockstep-timeout-s, which is also
-the timeout before the first round trip is known.
+trip + 4 x its variation, at least twice the round trip, doubled at each resend of the same
+sample), between a floor (20 ms over UDP, 250 ms over Zenoh, whose links do not lose) and
+--lockstep-timeout-s, which is also the timeout before the first round trip is known.
 
 While a run is in progress the plant announces its start again every second, and at once when an
 estimator appears (Zenoh liveliness): a restarted estimator or evaluator joins the run in
@@ -131,7 +131,10 @@ class ResendTimer:
         if self.srtt_s is None:
             base = self.max_s
         else:
-            base = min(max(self.srtt_s + 4.0 * self.rttvar_s, self.min_s), self.max_s)
+            # 2·SRTT too: a slow but steady estimator has a small variation, and SRTT + 4·RTTVAR
+            # alone would then sit just above its round trip
+            rto = max(self.srtt_s + 4.0 * self.rttvar_s, 2.0 * self.srtt_s)
+            base = min(max(rto, self.min_s), self.max_s)
         return min(base * 2.0 ** min(attempt, 30), self.max_s)
 
 
