@@ -423,6 +423,8 @@ class Evaluator:
                 dataset=st.dataset,
                 connect_url=self.rerun_connect,
                 level=st.level,
+                # a live recording may run for hours: rerun's in-memory footer index would grow
+                footer_at_close=True,
             )
         return st.recorder
 

@@ -284,6 +284,10 @@ class RunRecorder:
             this many seconds passed since the last send (see :meth:`log_batch`).
         level: "pack" or "cell": what the run's data is of (a property of the recording; a
             cell run's ``pack/*`` entities hold the cell's current and voltage).
+        footer_at_close: write the file without rerun's footer index while it is open and add
+            it at :meth:`close` (by compacting): rerun keeps that index in memory, ~0.4 kB per
+            send, which a live recording of hours grows by tens of MB. A process killed before
+            ``close`` leaves a file without footer either way (readable, ``verify`` fails).
     """
 
     def __init__(
@@ -298,6 +302,7 @@ class RunRecorder:
         min_rows: int = DEFAULT_MIN_ROWS,
         max_delay_s: float = DEFAULT_MAX_DELAY_S,
         level: str = "pack",
+        footer_at_close: bool = False,
     ) -> None:
         import rerun as rr
 
@@ -311,6 +316,7 @@ class RunRecorder:
         self.layout = str(layout)
         self.dataset = str(dataset)
         self.level = str(level)
+        self._footer_at_close = bool(footer_at_close)
         self._lock = threading.RLock()
         self._closed = False
         self._ma_current = TrailingMean(ma_window)
@@ -332,12 +338,15 @@ class RunRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = rr.RecordingStream(application_id)
         blueprint = default_blueprint(level)
+        footer = not self._footer_at_close
         if connect_url:
             self._rec.set_sinks(
-                rr.FileSink(str(self.path)), rr.GrpcSink(connect_url), default_blueprint=blueprint
+                rr.FileSink(str(self.path), write_footer=footer),
+                rr.GrpcSink(connect_url),
+                default_blueprint=blueprint,
             )
         else:
-            self._rec.save(self.path, default_blueprint=blueprint)
+            self._rec.save(self.path, default_blueprint=blueprint, write_footer=footer)
         self._rec.send_recording_name(f"{self.layout} {self.dataset}")
         self._rec.send_property(
             "soc_hil",
@@ -579,12 +588,12 @@ class RunRecorder:
                     self._rec.disconnect()
                     _OPEN.discard(self)
             if compact is None:
-                compact = (
+                compact = self._footer_at_close or (
                     self._chunks_sent >= COMPACT_MIN_CHUNKS
                     and self._rows_sent < COMPACT_ROWS_PER_CHUNK * self._chunks_sent
                 )
-            if compact:
-                compact_rrd(self.path)
+            if compact and not compact_rrd(self.path) and self._footer_at_close:
+                log.warning("recording %s stays without its footer (readable)", self.path)
             log.info("recording written: %s", self.path)
 
 
