@@ -80,7 +80,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nodes.estimator import make_estimator
-    from nodes.evaluator.offline import estimate_series, evaluate, write_estimates
+    from nodes.evaluator.offline import evaluate
 
     ds = read_data(args, "soc-hil evaluate")
     try:
@@ -90,10 +90,10 @@ def run(args: argparse.Namespace) -> int:
     if est.level != ds.level:
         ds = read_data(args, f"model {est.model_id}", level=est.level)
     # anything raised from here on is not the user's mistake
-    res = evaluate(est, ds, args.initial_soc, args.tolerance)
+    res = evaluate(est, ds, args.initial_soc, args.tolerance, keep_series=True)
+    soc = res.pop("soc_estimate")
     res["data"] = str(args.data)
     if args.estimates_out:
-        _, soc = estimate_series(make_estimator(args.model, level=ds.level), ds, res["initial_soc"])
         try:
             write_estimates(args.estimates_out, ds, soc)
         except OSError as exc:
@@ -122,3 +122,49 @@ def run(args: argparse.Namespace) -> int:
             f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)"
         )
     return 0
+
+
+#: columns of ``--estimates-out`` (what the generated C's ``--replay`` reads)
+ESTIMATES_COLUMNS = (
+    "time_s",
+    "dt_s",
+    "current_A",
+    "voltage_V",
+    "temperature_C",
+    "soc",
+    "soc_estimate",
+)
+
+
+def write_estimates(path, ds, soc_estimate) -> None:
+    """Write the estimate series of ``ds`` as CSV (:data:`ESTIMATES_COLUMNS`), atomically.
+
+    ``current_A`` is what the estimator saw (sensor errors included), ``dt_s`` the step it was
+    given (``sample_dt_s``), ``soc`` the reference; floats as Python's shortest round-trip repr,
+    so another implementation replaying the file gets the same inputs bit for bit.
+    """
+    import os
+    from pathlib import Path
+
+    import numpy as np
+
+    from nodes.dataset import sample_dt_s
+
+    est = np.asarray(soc_estimate, dtype=np.float64).reshape(-1)
+    if est.size != ds.n:
+        raise ValueError(f"{est.size} estimates for {ds.n} samples")
+    cols = [
+        ds.time_s,
+        sample_dt_s(ds.time_s),
+        ds.current_A,
+        ds.voltage_V,
+        ds.temperature_C,
+        ds.soc,
+        est,
+    ]
+    rows = zip(*(c.tolist() for c in cols), strict=True)
+    lines = "".join(",".join(map(repr, r)) + "\n" for r in rows)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(",".join(ESTIMATES_COLUMNS) + "\n" + lines)
+    os.replace(tmp, path)

@@ -15,18 +15,7 @@ from nodes.estimator import Estimator, make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
 from nodes.metrics import recovery_time_s, soc_metrics
 
-__all__ = ["evaluate", "estimate_series", "write_estimates", "ESTIMATES_COLUMNS"]
-
-#: columns of :func:`write_estimates` (and what the generated C's --replay reads)
-ESTIMATES_COLUMNS = (
-    "time_s",
-    "dt_s",
-    "current_A",
-    "voltage_V",
-    "temperature_C",
-    "soc",
-    "soc_estimate",
-)
+__all__ = ["evaluate", "estimate_series"]
 
 
 def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | None = None):
@@ -46,11 +35,17 @@ def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | Non
 
 
 def evaluate(
-    spec: str | Estimator, ds: Dataset, initial_soc: float | None = None, tolerance: float = 0.02
+    spec: str | Estimator,
+    ds: Dataset,
+    initial_soc: float | None = None,
+    tolerance: float = 0.02,
+    *,
+    keep_series: bool = False,
 ) -> dict:
     """Metrics of estimator ``spec`` over ``ds``, started from ``initial_soc`` (default: the
     first reference SOC). Keys: mspe, mape, rmse, mae, samples, model, model_id, data,
-    initial_soc, initial_error, recovery_s (None: never), tolerance; loop_* for a NARX."""
+    initial_soc, initial_error, recovery_s (None: never), tolerance; loop_* for a NARX;
+    with ``keep_series``, ``soc_estimate``: the estimates, shape (n,)."""
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
     soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
@@ -68,6 +63,8 @@ def evaluate(
             "tolerance": tolerance,
         }
     )
+    if keep_series:
+        out["soc_estimate"] = soc_est
     if isinstance(est, NarxEstimator):
         out.update(
             loop_diagnostics(
@@ -81,35 +78,3 @@ def evaluate(
             )
         )
     return out
-
-
-def write_estimates(path, ds: Dataset, soc_estimate) -> None:
-    """Write the estimate series of ``ds`` as CSV (:data:`ESTIMATES_COLUMNS`), atomically.
-
-    ``current_A`` is what the estimator saw (sensor errors included), ``dt_s`` the step it was
-    given (``sample_dt_s``), ``soc`` the reference; floats as Python's shortest round-trip repr,
-    so another implementation replaying the file gets the same inputs bit for bit.
-    """
-    import os
-    from pathlib import Path
-
-    import numpy as np
-
-    est = np.asarray(soc_estimate, dtype=np.float64).reshape(-1)
-    if est.size != ds.n:
-        raise ValueError(f"{est.size} estimates for {ds.n} samples")
-    cols = [
-        ds.time_s,
-        sample_dt_s(ds.time_s),
-        ds.current_A,
-        ds.voltage_V,
-        ds.temperature_C,
-        ds.soc,
-        est,
-    ]
-    rows = zip(*(c.tolist() for c in cols), strict=True)
-    text = ",".join(ESTIMATES_COLUMNS) + "\n" + "".join(",".join(map(repr, r)) + "\n" for r in rows)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
