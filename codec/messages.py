@@ -251,6 +251,39 @@ def _fixstr(text: str) -> bytes:
     return bytes([0xA0 | len(raw)]) + raw
 
 
+#: ranges and choices of the fast checks (the same rules as `_CHECKS`)
+_FLOAT_RANGES = {
+    "time_s": TIME_RANGE_S,
+    "current_A": CURRENT_RANGE_A,
+    "current_true_A": CURRENT_RANGE_A,
+    "voltage_V": VOLTAGE_RANGE_V,
+    "temperature_C": TEMPERATURE_RANGE_C,
+    "compute_us": COMPUTE_RANGE_US,
+    "sample_period_s": SAMPLE_PERIOD_RANGE_S,
+    "initial_soc": SOC_TRUE_RANGE,
+}
+_STR_RULES = {
+    "model": (1, None),
+    "run_id": (1, None),
+    "dataset": (0, None),
+    "event": (1, RUN_EVENTS),
+    "level": (1, RUN_LEVELS),
+}
+
+
+def _fast_rule(name: str, cls: type) -> tuple[str, Any, Any, Any]:
+    """(kind, lo, hi, choices) of a field for `_Layout.valid`: "f" float range, "u" uint64,
+    "s" string length range and choices."""
+    if name in _UINT_FIELDS:
+        return ("u", 0, UINT64_MAX, None)
+    if name in _STR_RULES:
+        min_len, choices = _STR_RULES[name]
+        return ("s", min_len, MAX_STR_LEN, choices)
+    if name == "soc":
+        return ("f", *(SOC_ESTIMATE_RANGE if cls is Estimate else SOC_TRUE_RANGE), None)
+    return ("f", *_FLOAT_RANGES[name], None)
+
+
 class _Layout:
     """The canonical wire form of one type: numbers first at fixed offsets, strings last."""
 
@@ -278,6 +311,7 @@ class _Layout:
         self.fixed_size = offset
         self.struct = struct.Struct(fmt)
         self.string_keys = [_fixstr(n) + b"\xd9" for n in self.strings]
+        self.encode_fast, self.decode_fast = _compile(self, cls, names)
 
     def pack(self, values: list[Any]) -> bytes:
         ordered = [values[i] for i in self.index]
@@ -289,6 +323,82 @@ class _Layout:
             raw = value.encode("ascii")
             parts += (key, bytes([len(raw)]), raw)
         return b"".join(parts)
+
+
+def _compile(lay: _Layout, cls: type, names: list[str]):
+    """The hot paths of one type, generated once at import (as `dataclasses` does):
+
+    - ``encode_fast(msg)``: the canonical bytes, or None when a value is not already in its
+      normalised form and range (the full `_validate` then converts it or names it);
+    - ``decode_fast(data)``: the message of a payload in exactly the canonical form with every
+      value valid, else None (any other encoding, or a bad value, takes the full path).
+
+    Both apply the rules of `_CHECKS` (see `_fast_rule`) with no per-field loop."""
+    ns: dict[str, Any] = {
+        "cls": cls,
+        "S": lay.struct,
+        "PREFIX": lay.prefix,
+        "KEYS": tuple(lay.keys),
+        "FIXED": lay.fixed_size,
+        "P": len(lay.prefix),
+    }
+    var = {n: f"v{i}" for i, n in enumerate(names)}
+    conds = []
+    for i, n in enumerate(names):
+        kind, lo, hi, choices = _fast_rule(n, cls)
+        v = var[n]
+        ns[f"lo{i}"], ns[f"hi{i}"], ns[f"ch{i}"] = lo, hi, choices
+        if kind == "f":
+            conds.append(f"type({v}) is float and lo{i} <= {v} <= hi{i}")
+        elif kind == "u":
+            conds.append(f"type({v}) is int and 0 <= {v} <= hi{i}")
+        else:
+            cond = f"type({v}) is str and lo{i} <= len({v}) <= hi{i} and {v}.isascii()"
+            cond += f" and {v}.isprintable()" + (f" and {v} in ch{i}" if choices else "")
+            conds.append(cond)
+    for j, key in enumerate(lay.string_keys):
+        ns[f"SK{j}"] = key
+    all_ok = " and ".join(f"({c})" for c in conds)
+    packed = ", ".join(f"KEYS[{j}], {var[n]}" for j, n in enumerate(lay.numbers))
+    enc = ["def encode_fast(msg):"]
+    enc += [f"    {var[n]} = msg.{n}" for n in names]
+    enc += [f"    if not ({all_ok}):", "        return None"]
+    parts = ["PREFIX", f"S.pack({packed})"]
+    for j, n in enumerate(lay.strings):
+        enc.append(f"    r{j} = {var[n]}.encode('ascii')")
+        parts += [f"SK{j}", f"bytes((len(r{j}),))", f"r{j}"]
+    enc.append(f"    return b''.join(({', '.join(parts)},))")
+    # decode: numbers come out of struct as float / int (uint64), so only ranges and strings
+    # need checking
+    dec = [
+        "def decode_fast(data):",
+        "    n = len(data)",
+        "    if n < FIXED or data[:P] != PREFIX:",
+        "        return None",
+        "    t = S.unpack_from(data, P)",
+        "    if t[0::2] != KEYS:",
+        "        return None",
+        f"    {', '.join(var[x] for x in lay.numbers)}, = t[1::2]",
+        "    pos = FIXED",
+    ]
+    for j, n in enumerate(lay.strings):
+        k = len(lay.string_keys[j])
+        dec += [
+            f"    if pos + {k} >= n or data[pos:pos + {k}] != SK{j}:",
+            "        return None",
+            f"    end = pos + {k + 1} + data[pos + {k}]",
+            "    try:",
+            f"        {var[n]} = bytes(data[pos + {k + 1}:end]).decode('ascii')",
+            "    except UnicodeDecodeError:",
+            "        return None",
+            "    pos = end",
+        ]
+    dec += ["    if pos != n:", "        return None"]
+    checks = [c for n, c in zip(names, conds, strict=True) if n not in _UINT_FIELDS]
+    dec += [f"    if not ({' and '.join(f'({c})' for c in checks)}):", "        return None"]
+    dec.append(f"    return cls({', '.join(var[n] for n in names)})")
+    exec("\n".join(enc) + "\n\n" + "\n".join(dec), ns)  # noqa: S102 - our own generated code
+    return ns["encode_fast"], ns["decode_fast"]
 
 
 _LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls) for cls in MESSAGE_TYPES.values()}
@@ -311,7 +421,9 @@ def encode(msg: Message) -> bytes:
     lay = _LAYOUTS.get(cls)
     if lay is None:
         raise TypeError(f"not a wire message: {_show(msg)}")
-    data = lay.pack(_validate(cls, lambda name: getattr(msg, name), cls.TYPE))
+    data = lay.encode_fast(msg)
+    if data is None:  # a value not already normalised: the full check converts or names it
+        data = lay.pack(_validate(cls, lambda name: getattr(msg, name), cls.TYPE))
     if len(data) > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"message of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     return data
@@ -330,6 +442,7 @@ class Decoder:
                 raise ValueError(f"not a wire message type: {_show(t)}")
         self._accepted = {t.TYPE: t for t in (types or MESSAGE_TYPES.values())}
         self._accepts_text = ", ".join(self._accepted)
+        self._fast = [_LAYOUTS[t].decode_fast for t in self._accepted.values()]
 
     @classmethod
     def for_stream(cls, stream: str) -> Decoder:
@@ -344,6 +457,12 @@ class Decoder:
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
         if len(data) > MAX_PAYLOAD_BYTES:
             raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        # the hot path: a payload in exactly the canonical form `encode` writes, read at its
+        # fixed offsets; anything else (another encoder's map, or a bad value) takes the full path
+        for decode_fast in self._fast:
+            msg = decode_fast(data)
+            if msg is not None:
+                return msg
         try:
             obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ...)

@@ -293,3 +293,28 @@ def test_strings_must_be_printable_ascii():
     est = {"v": 1, "type": "estimate", "seq": 0, "time_s": 0.0, "soc": 0.5, "compute_us": 1.0}
     with pytest.raises(DecodeError, match="bad `model`: expected printable ASCII"):
         decode_map(est | {"model": "a\nb"}, Decoder(Estimate))
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_canonical_fast_path_agrees_with_the_full_path(msg):
+    canonical = encode(msg)
+    obj = msgpack.unpackb(canonical, raw=False) | {"later_field": 1}  # not canonical
+    other = msgpack.packb(obj, use_bin_type=True)
+    decoder = Decoder(type(msg))
+    assert decoder.decode(canonical) == decoder.decode(other) == msg
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, 1e9])
+def test_canonical_payload_with_a_bad_value_is_named(value):
+    data = bytearray(encode(SAMPLES[0]))
+    offset = dict((n, o) for n, o, _ in wire_layout(Measurement))["current_A"]
+    data[offset : offset + 8] = struct.pack(">d", value)
+    with pytest.raises(DecodeError, match="current_A"):
+        Decoder(Measurement).decode(bytes(data))
+
+
+def test_canonical_payload_with_a_bad_string_is_named():
+    msg = SAMPLES[3]
+    data = encode(msg).replace(b"layout2", b"layout\x07")
+    with pytest.raises(DecodeError, match="model"):
+        Decoder(Estimate).decode(data)
