@@ -399,7 +399,8 @@ def serve(
             plant_gone_s[0] = None if alive else time.monotonic()
 
     transport.subscribe("run", on_run)
-    transport.subscribe("measurement", on_measurement)
+    # answered on the transport's receiving thread: no hand-off per sample
+    transport.subscribe("measurement", on_measurement, inline=True)
     transport.watch_alive(on_alive)
     transport.declare_alive("estimator")
     write_ready_file(ready_file)

@@ -54,7 +54,9 @@ class Transport(Protocol):
 
     def publisher(self, stream: str) -> Publisher: ...
 
-    def subscribe(self, stream: str, callback: Callback, *, latest_only: bool = False) -> None: ...
+    def subscribe(
+        self, stream: str, callback: Callback, *, latest_only: bool = False, inline: bool = False
+    ) -> None: ...
 
     def wait_for_subscribers(self, stream: str, timeout_s: float) -> bool: ...
 
@@ -81,9 +83,9 @@ def check_stream(stream: str) -> str:
     return stream
 
 
-def check_payload(payload: bytes) -> None:
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise ValueError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+def check_payload(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES) -> None:
+    if len(payload) > max_bytes:
+        raise ValueError(f"payload of {len(payload)} bytes exceeds {max_bytes}")
 
 
 class RateLimited:
@@ -116,27 +118,34 @@ class Delivery:
     backlog when the session closes: it is dropped), and `close()` waits for a running call."""
 
     def __init__(
-        self, stream: str, callback: Callback, counters: StreamCounters, limiter: RateLimited
+        self,
+        stream: str,
+        callback: Callable[..., None],
+        counters: StreamCounters,
+        limiter: RateLimited,
+        max_bytes: int = MAX_PAYLOAD_BYTES,
     ) -> None:
         self.stream = stream
         self.callback = callback
         self.counters = counters
         self._limiter = limiter
+        self._max_bytes = max_bytes
         self._lock = threading.RLock()  # re-entrant: close() may be called from the callback
         self.closed = False
 
-    def __call__(self, payload: bytes) -> None:
+    def __call__(self, payload: bytes, *args: object) -> None:
+        """``callback(*args, payload)``: e.g. a fleet subscriber's ``(rig, payload)``."""
         if self.closed:
             return
         c = self.counters
-        if len(payload) > MAX_PAYLOAD_BYTES:
+        if len(payload) > self._max_bytes:
             c.oversized += 1
             self._limiter.warning(
                 f"{self.stream}:oversized",
                 "%s: dropped a payload of %d bytes (max %d)",
                 self.stream,
                 len(payload),
-                MAX_PAYLOAD_BYTES,
+                self._max_bytes,
             )
             return
         with self._lock:
@@ -144,7 +153,7 @@ class Delivery:
                 return
             c.received += 1
             try:
-                self.callback(payload)
+                self.callback(*args, payload)
             except ValueError as exc:
                 c.rejected += 1
                 self._limiter.warning(

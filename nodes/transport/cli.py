@@ -17,7 +17,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from codec.keys import DEFAULT_RIG, validate_rig
+from codec.keys import DEFAULT_RIG, is_rig_pattern, validate_rig_or_pattern
 from nodes.errors import UserError
 from nodes.transport.base import Transport
 
@@ -72,7 +72,7 @@ def udp_port_span() -> int:
 
 def _rig(text: str) -> str:
     try:
-        return validate_rig(text)
+        return validate_rig_or_pattern(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -98,7 +98,8 @@ def add_transport_args(parser: argparse.ArgumentParser) -> None:
         "--rig",
         type=_rig,
         default=DEFAULT_RIG,
-        help="rig name: key expressions are soc-hil/RIG/... (default: %(default)s)",
+        help="rig name: key expressions are soc-hil/RIG/... (default: %(default)s); the "
+        "estimator also takes a pattern ('*', 'fleet-*') and serves every matching rig",
     )
     g.add_argument(
         "--mode",
@@ -252,13 +253,19 @@ def udp_config_from_args(args: argparse.Namespace, role: str):
     return listen, peers
 
 
-def open_transport(args: argparse.Namespace, role: str) -> Transport:
+def open_transport(args: argparse.Namespace, role: str, *, fleet: bool = False) -> Transport:
     """Open the transport chosen by ``args`` for `role` ("plant", "estimator", "evaluator", or
-    another name, which gets no UDP defaults). Use it as a context manager."""
+    another name, which gets no UDP defaults). Use it as a context manager. `fleet`: a rig
+    pattern is allowed (Zenoh only)."""
     kind = getattr(args, "transport", "zenoh")
     rig = getattr(args, "rig", DEFAULT_RIG)
     if kind not in TRANSPORTS:
         raise UserError(f"bad --transport {kind!r}: expected one of {', '.join(TRANSPORTS)}")
+    if is_rig_pattern(rig) and not (fleet and kind == "zenoh"):
+        raise UserError(
+            f"bad --rig {rig!r}: a rig pattern is served only by the estimator over Zenoh "
+            f"(the {role} {'speaks for one rig' if not fleet else 'over UDP serves one rig'})"
+        )
     _check_security_options(args, kind)
     try:
         if kind == "zenoh":
@@ -266,7 +273,7 @@ def open_transport(args: argparse.Namespace, role: str) -> Transport:
 
             conf = zenoh_config_from_args(args, role)
             try:
-                return ZenohTransport(conf, rig=rig)
+                return ZenohTransport(conf, rig=rig, fleet=fleet)
             except ValueError as exc:
                 if getattr(args, "secure", None) is None:
                     raise

@@ -464,11 +464,14 @@ class UdpTransport:
                 )
             return pub
 
-    def subscribe(self, stream: str, callback: Callback, *, latest_only: bool = False) -> None:
+    def subscribe(
+        self, stream: str, callback: Callback, *, latest_only: bool = False, inline: bool = False
+    ) -> None:
         """Bind `stream`'s local address and call `callback(payload)` for each accepted datagram
         (`latest_only`: only the newest one whenever the callback is free). One subscription
         per stream. Callbacks of all streams run in the transport's receiver thread in the order
-        datagrams are read (a latest_only stream in its own thread); they never raise out."""
+        datagrams are read (a latest_only stream in its own thread); they never raise out.
+        (`inline` changes nothing: the receiver thread always calls the callback directly.)"""
         check_stream(stream)
         with self._lock:
             self._check_open()

@@ -28,7 +28,22 @@ from pathlib import Path
 
 import zenoh
 
-from codec.keys import DEFAULT_RIG, STREAMS, alive_prefix, key, liveliness_key, validate_rig
+from codec.keys import (
+    BATCH_PATHS,
+    DEFAULT_RIG,
+    ROOT,
+    STREAM_PATHS,
+    STREAMS,
+    alive_prefix,
+    is_rig_pattern,
+    key,
+    liveliness_key,
+    pattern_key,
+    rig_of_key,
+    validate_rig,
+    validate_rig_or_pattern,
+)
+from codec.messages import MAX_PAYLOAD_BYTES
 from nodes.transport.base import (
     Callback,
     Delivery,
@@ -97,13 +112,21 @@ def zenoh_config(
 class ZenohPublisher:
     """`Publisher` on one stream's key expression."""
 
-    def __init__(self, stream: str, pub: zenoh.Publisher, counters: StreamCounters) -> None:
+    def __init__(
+        self,
+        stream: str,
+        pub: zenoh.Publisher,
+        counters: StreamCounters,
+        max_bytes: int = MAX_PAYLOAD_BYTES,
+    ) -> None:
         self.stream = stream
         self._pub = pub
         self._counters = counters
+        self._max_bytes = max_bytes
 
     def put(self, payload: bytes) -> None:
-        check_payload(payload)
+        if len(payload) > self._max_bytes:
+            check_payload(payload, self._max_bytes)
         self._pub.put(payload)
         self._counters.sent += 1
 
@@ -163,8 +186,13 @@ class ZenohTransport:
 
     name = "zenoh"
 
-    def __init__(self, config: zenoh.Config | None = None, rig: str = DEFAULT_RIG) -> None:
-        self.rig = validate_rig(rig)
+    def __init__(
+        self, config: zenoh.Config | None = None, rig: str = DEFAULT_RIG, *, fleet: bool = False
+    ) -> None:
+        """`fleet`: `rig` may be a rig pattern (``*``, ``fleet-*``); the per-rig methods
+        (`subscribe_rigs`, `rig_publisher`) then serve every matching rig."""
+        self.rig = validate_rig_or_pattern(rig) if fleet else validate_rig(rig)
+        self.fleet = is_rig_pattern(self.rig)
         try:
             self.session = zenoh.open(config if config is not None else zenoh.Config())
         except Exception as exc:  # e.g. a listen port already in use
@@ -172,7 +200,8 @@ class ZenohTransport:
             raise ValueError(f"cannot open zenoh session: {text}") from None
         self._lock = threading.Lock()
         self._publishers: dict[str, ZenohPublisher] = {}
-        self._counters = {s: StreamCounters() for s in STREAMS}
+        self._counters = {s: StreamCounters() for s in (*STREAMS, *BATCH_PATHS)}
+        self._rig_publishers: dict[tuple[str, str], ZenohPublisher] = {}
         self._entities: list = []  # subscribers, tokens, listeners: undeclared at close
         self._slots: list[LatestSlot] = []
         self._deliveries: list[Delivery] = []
@@ -216,6 +245,8 @@ class ZenohTransport:
 
     # --- streams ---------------------------------------------------------------------------
     def key(self, stream: str) -> str:
+        if self.fleet:
+            return pattern_key(self.rig, STREAM_PATHS[check_stream(stream)])
         return key(self.rig, check_stream(stream))
 
     def counters(self, stream: str) -> StreamCounters:
@@ -232,6 +263,8 @@ class ZenohTransport:
         `lossless`: ``CongestionControl.BLOCK`` (put waits while congested) else ``DROP``.
         `express`: send each message at once instead of batching (lower latency for one
         message in flight, as in lockstep; batching only pays for bursts)."""
+        if self.fleet:
+            raise ValueError(f"rig pattern {self.rig!r}: publish per rig (rig_publisher)")
         with self._lock:
             self._check_open()
             pub = self._publishers.get(stream)
@@ -246,15 +279,18 @@ class ZenohTransport:
                 )
             return pub
 
-    def subscribe(self, stream: str, callback: Callback, *, latest_only: bool = False) -> None:
+    def subscribe(
+        self, stream: str, callback: Callback, *, latest_only: bool = False, inline: bool = False
+    ) -> None:
         """Call `callback(payload)` for every sample of `stream` (or, `latest_only`, for the
         newest one whenever the callback is free).
 
         Callbacks of one stream run in order in one thread. The ``run`` stream's run on Zenoh's
         network thread, so a ``run`` message is handled before any later sample of the same
-        publisher is delivered on another stream (keep those callbacks short). Callbacks never
-        raise out: ValueError counts as `rejected`, other exceptions as `errors` (both logged,
-        rate-limited)."""
+        publisher is delivered on another stream (keep those callbacks short); `inline` runs any
+        stream's there (no thread hand-off per sample: the estimator's measurements). Callbacks
+        never raise out: ValueError counts as `rejected`, other exceptions as `errors` (both
+        logged, rate-limited)."""
         delivery = Delivery(stream, callback, self.counters(stream), self._limiter)
         if latest_only:
             slot = LatestSlot(delivery, name=f"zenoh-latest-{stream}")
@@ -265,7 +301,7 @@ class ZenohTransport:
             # on the network thread: it only swaps a reference
             handler = zenoh.handlers.Callback(on_sample, indirect=False)
         else:
-            inline = stream in CONTROL_STREAMS
+            inline = inline or stream in CONTROL_STREAMS
 
             def on_sample(sample: zenoh.Sample) -> None:
                 if inline:
@@ -287,6 +323,92 @@ class ZenohTransport:
             if latest_only:
                 self._slots.append(slot)
             self._entities.append(self.session.declare_subscriber(self.key(stream), handler))
+
+    # --- a fleet: every rig matching the pattern ---------------------------------------------
+    def subscribe_rigs(
+        self,
+        kind: str,
+        callback: Callable[[str, bytes], None],
+        *,
+        inline: bool = True,
+        max_bytes: int = MAX_PAYLOAD_BYTES,
+    ) -> None:
+        """Call `callback(rig, payload)` for every sample of stream `kind` (a per-rig stream, or
+        a batch stream of `BATCH_PATHS`, whose "rig" is the gateway) of every rig matching the
+        transport's rig (pattern). `inline`: on Zenoh's network thread (else a callback thread
+        of its own, in order)."""
+        path = BATCH_PATHS.get(kind) or STREAM_PATHS[check_stream(kind)]
+        delivery = Delivery(kind, callback, self._counters[kind], self._limiter, max_bytes)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if inline:
+                _network_thread.active = True
+            try:
+                delivery(sample.payload.to_bytes(), rig_of_key(str(sample.key_expr)))
+            finally:
+                if inline:
+                    _network_thread.active = False
+
+        handler = zenoh.handlers.Callback(on_sample, indirect=not inline)
+        with self._lock:
+            self._check_open()
+            self._deliveries.append(delivery)
+            self._entities.append(
+                self.session.declare_subscriber(pattern_key(self.rig, path), handler)
+            )
+
+    def rig_publisher(
+        self, rig: str, kind: str, *, max_bytes: int = MAX_PAYLOAD_BYTES
+    ) -> ZenohPublisher:
+        """The (cached) publisher of stream `kind` on one rig (or gateway); lossless, express.
+        `release_rig` undeclares a rig's publishers."""
+        cache_key = (rig, kind)
+        pub = self._rig_publishers.get(cache_key)
+        if pub is not None:
+            return pub
+        path = BATCH_PATHS.get(kind) or STREAM_PATHS[check_stream(kind)]
+        with self._lock:
+            self._check_open()
+            zpub = self.session.declare_publisher(
+                f"{ROOT}/{validate_rig(rig)}/{path}",
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True,
+            )
+            pub = self._rig_publishers[cache_key] = ZenohPublisher(
+                kind, zpub, self._counters[kind], max_bytes
+            )
+        return pub
+
+    def release_rig(self, rig: str) -> None:
+        """Undeclare the publishers of `rig` (its state is gone: nothing kept per rig)."""
+        with self._lock:
+            for kind in (*STREAMS, *BATCH_PATHS):
+                pub = self._rig_publishers.pop((rig, kind), None)
+                if pub is not None:
+                    with contextlib.suppress(Exception):  # session closing: nothing to release
+                        pub._pub.undeclare()
+
+    def declare_token(self, key_expr: str) -> None:
+        """Hold a liveliness token on `key_expr` until `close()` (e.g. a shard's)."""
+        with self._lock:
+            self._check_open()
+            self._entities.append(self.session.liveliness().declare_token(key_expr))
+
+    def watch_tokens(self, key_expr: str, callback: Callable[[str, bool], None]) -> None:
+        """Call `callback(token key, alive)` for every liveliness token matching `key_expr`
+        (those already alive too). Runs in a Zenoh thread; exceptions are logged."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._limiter.warning("tokens", "liveliness callback failed", exc_info=True)
+
+        with self._lock:
+            self._check_open()
+            self._entities.append(
+                self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+            )
 
     def wait_for_subscribers(self, stream: str, timeout_s: float) -> bool:
         """True as soon as at least one subscriber matches `stream` (False after `timeout_s`)."""
@@ -311,6 +433,9 @@ class ZenohTransport:
             self._check_open()
             self._entities.append(self.session.liveliness().declare_token(token_key))
 
+    def _alive_prefix(self) -> str:
+        return pattern_key(self.rig, "alive/*") if self.fleet else alive_prefix(self.rig)
+
     def wait_for_alive(self, role: str, timeout_s: float) -> bool:
         """True as soon as a peer holds the token of `role` (False after `timeout_s`)."""
         alive = threading.Event()
@@ -331,11 +456,12 @@ class ZenohTransport:
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         """Call `callback(role, alive)` whenever a peer of this rig appears or disappears
         (including those already alive). Runs in a Zenoh thread; exceptions are logged."""
-        prefix_len = len(alive_prefix(self.rig)) - 1
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                callback(str(sample.key_expr)[prefix_len:], sample.kind == zenoh.SampleKind.PUT)
+                # the last chunk: a fleet estimator's token has a pattern for the rig chunk
+                role = str(sample.key_expr).rsplit("/", 1)[1]
+                callback(role, sample.kind == zenoh.SampleKind.PUT)
             except Exception:
                 self._limiter.warning("alive", "liveliness callback failed", exc_info=True)
 
@@ -343,7 +469,7 @@ class ZenohTransport:
             self._check_open()
             self._entities.append(
                 self.session.liveliness().declare_subscriber(
-                    alive_prefix(self.rig), on_sample, history=True
+                    self._alive_prefix(), on_sample, history=True
                 )
             )
 
