@@ -13,8 +13,22 @@ lockstep by <= 10 %.
 Target: no peer's RSS grows by more than 5 MB after its first minute. Ctrl-C/SIGTERM ends it
 early, with the summary.
 
+The rig benchmark also measures the estimator against its floor with one client of its own
+(Zenoh: one session timing each estimate on its receiving thread; UDP: blocking sockets), the
+peers interleaved to cancel the machine's drift: the minimal peer of the same protocol
+(bench/minimal_peer.py) and the estimator over Zenoh, back to back (alternating blocks of 250)
+and at 10 Hz; the raw Python UDP ping-pong and the estimator over UDP at 10 Hz (every 100 ms one
+sample to each of the four, 25 ms apart). Targets (`ratios` in the JSON): the estimator's p50
+<= 1.2 x the floor's (Zenoh back to back and 10 Hz; UDP 10 Hz), p99 <= 2 x, and the Zenoh
+lockstep of plant + estimator >= 0.8 / (the minimal peer's mean back-to-back round trip).
+
+``soc-hil bench fleet`` plays fleets of 100, 300, 1,000 and 3,000 rigs at 10 Hz (soc-hil fleet)
+against the estimator (--rig 'fleet-*') and the minimal peer in turn, and 10,000 rigs through
+one gateway (--batched) against the estimator; per run: answered fraction, latency, CPU per rig.
+
 Examples:
   soc-hil bench
+  soc-hil bench fleet --rigs-list 100,1000 --fleet-duration-s 10 --batched-rigs 0
   soc-hil bench --realtime-samples 300 --model layout1
   soc-hil bench soak --minutes 60 > soak.jsonl
   soc-hil bench soak --minutes 0.5 --transport udp --interval-s 5
@@ -31,10 +45,13 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from nodes import paths
@@ -43,7 +60,7 @@ from nodes.demo import ensure_datasets
 from nodes.errors import UserError
 from nodes.launcher import LocalRig, Peer
 from nodes.runtime import CpuLatencyQos, StopFlag
-from nodes.transport import free_udp_port_base
+from nodes.transport import free_udp_port_base, udp_loopback_args
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +217,414 @@ def measure_recording(model: str, data: Path, logs: Path, repeats: int) -> dict:
         "lockstep_per_s": rates,
         "best_per_s": best,
         "slowdown": 1.0 - best["record"] / best["no_record"],
+    }
+
+
+# --- the same client against the minimal peer and the estimator ------------------------------
+
+#: 10 Hz samples per stream of the same-client comparison (interleaved: 4 streams in 100 ms)
+RATIO_SAMPLES = 2000
+#: back-to-back samples per peer of the same-client comparison (in alternating blocks)
+B2B_SAMPLES = 5000
+B2B_BLOCK = 250
+#: samples of each block left out: the first ones after the other peer's block
+B2B_SKIP = 5
+#: ratio targets: p50 at most this many times the floor's, p99 at most RATIO_P99 times, and
+#: lockstep at least LOCKSTEP_FRACTION of 1 / (the minimal peer's mean back-to-back round trip)
+RATIO_P50 = 1.2
+RATIO_P99 = 2.0
+LOCKSTEP_FRACTION = 0.8
+#: how long the same client waits for one answer [s]
+PING_TIMEOUT_S = 1.0
+
+
+def _rtt_stats(rtt_us) -> dict:
+    r = np.asarray(rtt_us, dtype=np.float64)
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return {"p50": None, "p99": None, "max": None, "mean": None, "samples": 0}
+    return {
+        "p50": float(np.percentile(r, 50)),
+        "p99": float(np.percentile(r, 99)),
+        "max": float(r.max()),
+        "mean": float(r.mean()),
+        "samples": int(r.size),
+    }
+
+
+class _Rows:
+    """Measurement payloads of one stream: rows of a dataset played over and over, each with
+    its own seq and time_s (k + 1) * 0.1 s (a run from seq 0)."""
+
+    def __init__(self, data: Path) -> None:
+        from nodes.dataset import load_csv
+
+        d = load_csv(data)
+        cols = (d.current_A.tolist(), d.voltage_V.tolist(), d.temperature_C.tolist())
+        self.rows = list(zip(*cols, strict=True))
+
+    def payload(self, k: int) -> bytes:
+        from codec.messages import Measurement, encode
+
+        i, v, t = self.rows[k % len(self.rows)]
+        return encode(
+            Measurement(seq=k, time_s=(k + 1) * 0.1, current_A=i, voltage_V=v, temperature_C=t)
+        )
+
+
+def _run_start(run_id: str) -> bytes:
+    from codec.messages import RunControl, encode
+
+    return encode(RunControl(0, "start", run_id, "bench", 10**9, 0.1, 0.6))
+
+
+class ZenohPing:
+    """The same client for every Zenoh peer: one session, one measurement publisher per rig
+    (lossless, express, as the plant's), one estimate subscriber per rig whose callback runs on
+    Zenoh's receiving thread (no hand-off: the arrival time is taken there) and, back to back,
+    sends the next measurement itself. One measurement in flight at a time."""
+
+    def __init__(self, endpoints: list[str], rigs: list[str], rows: _Rows) -> None:
+        import zenoh
+
+        from codec.keys import key
+        from nodes.transport.zenoh import zenoh_config
+
+        conf = zenoh_config(mode="peer", connect=endpoints, multicast_scouting=False)
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.rows = rows
+        self.pub, self.run_pub = {}, {}
+        self.sent_s: dict[str, dict[int, float]] = {}
+        self.rtt_us: dict[str, list[float]] = {}
+        self.seq: dict[str, int] = {}
+        self._left: dict[str, int] = {}
+        self._done = threading.Event()
+        block = zenoh.CongestionControl.BLOCK
+        for rig in rigs:
+            self.pub[rig] = self.session.declare_publisher(
+                key(rig, "measurement"), congestion_control=block, express=True
+            )
+            self.run_pub[rig] = self.session.declare_publisher(
+                key(rig, "run"), congestion_control=block, express=True
+            )
+            self.sent_s[rig], self.rtt_us[rig], self.seq[rig], self._left[rig] = {}, [], 0, 0
+            self.session.declare_subscriber(
+                key(rig, "estimate"),
+                zenoh.handlers.Callback(self._on_estimate(rig), indirect=False),
+            )
+        deadline = time.monotonic() + 30.0
+        while not all(p.matching_status.matching for p in self.pub.values()):
+            if time.monotonic() > deadline:
+                raise UserError(f"bench: no subscriber of {rigs} within 30 s")
+            time.sleep(0.01)
+
+    def _on_estimate(self, rig: str):
+        sent_s, rtt_us = self.sent_s[rig], self.rtt_us[rig]
+
+        def on_sample(sample) -> None:
+            now = time.perf_counter()
+            seq = msgpack.unpackb(sample.payload.to_bytes())["seq"]
+            t0 = sent_s.pop(seq, None)
+            if t0 is None:
+                return  # a duplicate or a stale answer
+            rtt_us.append((now - t0) * 1e6)
+            if self._left[rig] > 0:
+                self._left[rig] -= 1
+                self.send(rig)
+            elif self._left[rig] == 0:
+                self._left[rig] = -1
+                self._done.set()
+
+        return on_sample
+
+    def start_runs(self, tag: str) -> None:
+        """A new run on every rig (seq from 0)."""
+        for rig, pub in self.run_pub.items():
+            self.seq[rig] = 0
+            pub.put(_run_start(f"{tag}-{rig}-{uuid.uuid4().hex[:8]}"))
+
+    def send(self, rig: str) -> None:
+        k = self.seq[rig]
+        self.seq[rig] = k + 1
+        payload = self.rows.payload(k)
+        self.sent_s[rig][k] = time.perf_counter()
+        self.pub[rig].put(payload)
+
+    def back_to_back(self, rig: str, n: int) -> list[float]:
+        """Round trips [us] of `n` samples back to back (the answer sends the next)."""
+        start = len(self.rtt_us[rig])
+        self._done.clear()
+        self._left[rig] = n - 1
+        self.send(rig)
+        if not self._done.wait(max(30.0, n * 0.01)):
+            raise UserError(f"bench: back-to-back samples on {rig} stopped being answered")
+        self.sent_s[rig].clear()
+        return self.rtt_us[rig][start:]
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class UdpPing:
+    """The same client for both UDP peers: one blocking socket per peer, send then receive
+    (the raw ping-pong's own client loop). The estimator's estimates come to the plant's port,
+    so its socket is bound there."""
+
+    def __init__(self, estimator_base: int, echo_port: int, rows: _Rows) -> None:
+        from nodes.transport.cli import UDP_PORT_OFFSETS
+
+        self.rows = rows
+        self.est = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.est.bind(("127.0.0.1", estimator_base + UDP_PORT_OFFSETS[("plant", "estimate")]))
+        self.est.settimeout(PING_TIMEOUT_S)
+        self.est_measurement = (
+            "127.0.0.1",
+            estimator_base + UDP_PORT_OFFSETS[("estimator", "measurement")],
+        )
+        self.est_run = ("127.0.0.1", estimator_base + UDP_PORT_OFFSETS[("estimator", "run")])
+        self.echo = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.echo.connect(("127.0.0.1", echo_port))
+        self.echo.settimeout(PING_TIMEOUT_S)
+        self.seq = 0
+
+    def start_run(self, tag: str) -> None:
+        self.seq = 0
+        for _ in range(3):  # as the plant does over UDP
+            self.est.sendto(_run_start(f"{tag}-{uuid.uuid4().hex[:8]}"), self.est_run)
+        time.sleep(0.05)
+
+    def ping_estimator(self) -> float:
+        """One round trip [us] to the estimator (NaN when unanswered)."""
+        k = self.seq
+        self.seq += 1
+        payload = self.rows.payload(k)
+        t0 = time.perf_counter()
+        self.est.sendto(payload, self.est_measurement)
+        try:
+            while True:
+                data = self.est.recv(2048)
+                if data and msgpack.unpackb(data).get("seq") == k:
+                    return (time.perf_counter() - t0) * 1e6
+        except TimeoutError:
+            return float("nan")
+
+    def ping_echo(self) -> float:
+        """One round trip [us] of the raw ping-pong (a 111-byte datagram echoed)."""
+        payload = self.rows.payload(self.seq)
+        t0 = time.perf_counter()
+        self.echo.send(payload)
+        try:
+            self.echo.recv(2048)
+        except TimeoutError:
+            return float("nan")
+        return (time.perf_counter() - t0) * 1e6
+
+    def close(self) -> None:
+        self.est.close()
+        self.echo.close()
+
+
+def measure_same_client(
+    model: str, data: Path, logs: Path, ratio_samples: int, b2b_samples: int
+) -> dict:
+    """The minimal peer (bench/minimal_peer.py) and the estimator measured by the same client,
+    interleaved: Zenoh back to back in alternating blocks, then every 100 ms one sample to each
+    of the four peers in turn (Zenoh minimal, Zenoh estimator, raw UDP ping-pong, UDP
+    estimator; 25 ms apart, so each peer sees 10 Hz)."""
+    from nodes.fleet import MINIMAL_PEER
+    from nodes.transport import free_tcp_ports
+
+    if not MINIMAL_PEER.is_file():
+        raise UserError(f"{MINIMAL_PEER} not found: soc-hil bench runs from a source checkout")
+    ports = free_tcp_ports(["minimal", "estimator"])
+    ep = {role: f"tcp/127.0.0.1:{port}" for role, port in ports.items()}
+    rig_min, rig_est = "bench-minimal", "bench-estimator"
+    udp_base = free_udp_port_base()
+    zenoh_args = ["--transport", "zenoh", "--mode", "peer", "--no-multicast-scouting"]
+    est_args = ["--model", model, "--no-state", *LOW_LATENCY]
+    peers = [
+        Peer(
+            "minimal",
+            ["--rig", rig_min, "--listen", ep["minimal"]],
+            log_dir=logs,
+            program=[sys.executable, str(MINIMAL_PEER)],
+        ),
+        Peer(
+            "estimator",
+            [*est_args, "--rig", rig_est, *zenoh_args, "--listen", ep["estimator"]],
+            log_dir=logs,
+        ),
+        Peer("estimator", [*est_args, *udp_loopback_args(udp_base)], log_dir=logs),
+    ]
+    ctx = mp.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    echo_port = free_udp_port_base()
+    echo = ctx.Process(target=_echo_server, args=(echo_port, ready, stop), daemon=True)
+    echo.start()
+    zping = uping = None
+    rows = _Rows(data)
+    try:
+        for peer in peers:
+            peer.wait_ready()
+        if not ready.wait(30):
+            raise UserError("raw UDP echo process did not start")
+        zping = ZenohPing([ep["minimal"], ep["estimator"]], [rig_min, rig_est], rows)
+        uping = UdpPing(udp_base, echo_port, rows)
+        b2b: dict[str, list[float]] = {
+            "minimal": [],
+            "estimator": [],
+            "raw_udp": [],
+            "udp_estimator": [],
+        }
+        zping.start_runs("b2b")
+        uping.start_run("b2b")
+        zping.back_to_back(rig_est, 50)  # warm-up, both
+        zping.back_to_back(rig_min, 50)
+        print(f"bench: same client, back to back ({b2b_samples} per peer) ...", file=sys.stderr)
+        done = 0
+        while done < b2b_samples:
+            n = min(B2B_BLOCK, b2b_samples - done) + B2B_SKIP
+            b2b["minimal"] += zping.back_to_back(rig_min, n)[B2B_SKIP:]
+            b2b["estimator"] += zping.back_to_back(rig_est, n)[B2B_SKIP:]
+            b2b["raw_udp"] += [uping.ping_echo() for _ in range(n)][B2B_SKIP:]
+            b2b["udp_estimator"] += [uping.ping_estimator() for _ in range(n)][B2B_SKIP:]
+            done += n - B2B_SKIP
+        print(
+            f"bench: same client, 10 Hz ({ratio_samples} per peer, interleaved, "
+            f"{ratio_samples * 0.1:.0f} s) ...",
+            file=sys.stderr,
+        )
+        zping.start_runs("10hz")
+        uping.start_run("10hz")
+        start = {rig: len(zping.rtt_us[rig]) for rig in (rig_min, rig_est)}
+        udp: dict[str, list[float]] = {"raw_udp": [], "udp_estimator": []}
+        t0 = time.perf_counter() + 0.1
+        for k in range(ratio_samples):
+            for slot, what in enumerate((rig_min, rig_est, "raw_udp", "udp_estimator")):
+                delay = t0 + k * 0.1 + slot * 0.025 - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                if what == "raw_udp":
+                    udp["raw_udp"].append(uping.ping_echo())
+                elif what == "udp_estimator":
+                    udp["udp_estimator"].append(uping.ping_estimator())
+                else:
+                    zping.send(what)
+        time.sleep(0.2)
+        realtime = {
+            "minimal": zping.rtt_us[rig_min][start[rig_min] :],
+            "estimator": zping.rtt_us[rig_est][start[rig_est] :],
+            **udp,
+        }
+    finally:
+        if zping is not None:
+            zping.close()
+        if uping is not None:
+            uping.close()
+        stop.set()
+        echo.join(5)
+        for peer in peers:
+            peer.stop()
+    return {
+        "client": "one process: a Zenoh session (answers timed on its receiving thread) and "
+        "blocking UDP sockets; peers measured interleaved",
+        "zenoh_b2b_us": {k: _rtt_stats(b2b[k]) for k in ("minimal", "estimator")},
+        "zenoh_10hz_us": {k: _rtt_stats(realtime[k]) for k in ("minimal", "estimator")},
+        "udp_b2b_us": {k: _rtt_stats(b2b[k]) for k in ("raw_udp", "udp_estimator")},
+        "udp_10hz_us": {k: _rtt_stats(realtime[k]) for k in ("raw_udp", "udp_estimator")},
+        "answered": {k: int(np.isfinite(v).sum()) for k, v in realtime.items()},
+    }
+
+
+def same_client_ratios(same: dict, zenoh_lockstep_per_s: float | None) -> dict:
+    """The estimator against its floor: {name: {measured, target, met}} (ratios)."""
+
+    def ratio(group: str, real: str, floor: str, q: str, target: float) -> dict:
+        a, b = same[group][real][q], same[group][floor][q]
+        value = None if a is None or not b else a / b
+        return {"target": target, "measured": value, "met": value is not None and value <= target}
+
+    out = {
+        "zenoh_b2b_p50_vs_minimal": ratio("zenoh_b2b_us", "estimator", "minimal", "p50", RATIO_P50),
+        "zenoh_10hz_p50_vs_minimal": ratio(
+            "zenoh_10hz_us", "estimator", "minimal", "p50", RATIO_P50
+        ),
+        "zenoh_b2b_p99_vs_minimal": ratio("zenoh_b2b_us", "estimator", "minimal", "p99", RATIO_P99),
+        "zenoh_10hz_p99_vs_minimal": ratio(
+            "zenoh_10hz_us", "estimator", "minimal", "p99", RATIO_P99
+        ),
+        "udp_10hz_p50_vs_raw_udp": ratio(
+            "udp_10hz_us", "udp_estimator", "raw_udp", "p50", RATIO_P50
+        ),
+        "udp_10hz_p99_vs_raw_udp": ratio(
+            "udp_10hz_us", "udp_estimator", "raw_udp", "p99", RATIO_P99
+        ),
+    }
+    mean_us = same["zenoh_b2b_us"]["minimal"]["mean"]
+    value = None
+    if zenoh_lockstep_per_s and mean_us:
+        value = zenoh_lockstep_per_s * mean_us / 1e6  # lockstep rate x the floor's round trip
+    out["zenoh_lockstep_vs_minimal_rtt"] = {
+        "target": LOCKSTEP_FRACTION,
+        "measured": value,
+        "met": value is not None and value >= LOCKSTEP_FRACTION,
+        "lockstep_per_s": zenoh_lockstep_per_s,
+        "target_per_s": None if not mean_us else LOCKSTEP_FRACTION * 1e6 / mean_us,
+        "rule": "plant+estimator lockstep samples/s >= 0.8 / (minimal peer's mean b2b round trip)",
+    }
+    return out
+
+
+def measure_minimal_lockstep(data: Path, logs: Path) -> dict:
+    """The real plant in lockstep over Zenoh against the minimal peer: the floor of lockstep."""
+    from nodes.fleet import MINIMAL_PEER
+    from nodes.transport import free_tcp_ports
+
+    port = free_tcp_ports(["minimal"])["minimal"]
+    ep = f"tcp/127.0.0.1:{port}"
+    minimal = Peer(
+        "minimal",
+        ["--rig", "bench-minimal-ls", "--listen", ep],
+        log_dir=logs,
+        program=[sys.executable, str(MINIMAL_PEER)],
+    )
+    try:
+        minimal.wait_ready()
+        stats = logs / "plant-minimal-lockstep.json"
+        plant = Peer(
+            "plant",
+            [
+                "--data",
+                str(data),
+                "--pace",
+                "lockstep",
+                "--no-progress",
+                "--without-evaluator",
+                "--stats-json",
+                str(stats),
+                *LOW_LATENCY,
+                "--rig",
+                "bench-minimal-ls",
+                "--transport",
+                "zenoh",
+                "--mode",
+                "peer",
+                "--no-multicast-scouting",
+                "--connect",
+                ep,
+            ],
+            log_dir=logs,
+        )
+        if plant.wait(timeout_s=600) != 0:
+            raise UserError(f"plant failed; see {plant.log_path}:\n{plant.tail()}")
+        st = json.loads(stats.read_text())
+    finally:
+        minimal.stop()
+    return {
+        "lockstep_per_s": st["samples_per_s"],
+        "lockstep_rtt_us": st["rtt_us"],
+        "lockstep_lost": st["lost"],
     }
 
 
@@ -550,7 +975,14 @@ def run_soak(args: argparse.Namespace) -> int:
     return 1 if result["failure"] else 0
 
 
-BENCHMARKS = ("rig", "soak")
+BENCHMARKS = ("rig", "soak", "fleet")
+#: options of `bench fleet` only (dest -> flag), refused by the others
+FLEET_OPTIONS = {
+    "rigs_list": "--rigs-list",
+    "fleet_duration_s": "--fleet-duration-s",
+    "batched_rigs": "--batched-rigs",
+    "batched_duration_s": "--batched-duration-s",
+}
 #: options of `bench soak` only (dest -> flag), refused by `bench rig`
 SOAK_OPTIONS = {
     "minutes": "--minutes",
@@ -569,7 +1001,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         choices=BENCHMARKS,
         default="rig",
         help="rig (default): round trips, lockstep rate, recording cost; "
-        "soak: memory and file descriptors of the peers over a long real-time run",
+        "soak: memory and file descriptors of the peers over a long real-time run; "
+        "fleet: one estimator serving 100-3,000 rigs (and 10,000 batched) against the "
+        "minimal peer",
     )
     parser.add_argument("--model", default="layout2", help="estimator to run (default layout2)")
     parser.add_argument("--dataset", default="test_a", help="dataset of --data-dir (test_a)")
@@ -588,9 +1022,59 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--skip-recording", action="store_true")
     parser.add_argument(
+        "--ratio-samples",
+        type=int_at_least(20),
+        default=RATIO_SAMPLES,
+        metavar="N",
+        help="10 Hz samples per peer of the minimal-peer comparison (default %(default)s; "
+        "the four peers interleaved: N x 0.1 s)",
+    )
+    parser.add_argument(
+        "--b2b-samples",
+        type=int_at_least(20),
+        default=B2B_SAMPLES,
+        metavar="N",
+        help="back-to-back samples per peer of the minimal-peer comparison (default %(default)s)",
+    )
+    parser.add_argument(
+        "--skip-ratios",
+        action="store_true",
+        help="skip the comparison with the minimal peer and the raw UDP ping-pong",
+    )
+    parser.add_argument(
         "--low-latency",
         action="store_true",
         help="run every peer with --low-latency (PM QoS; needs root)",
+    )
+    fl = parser.add_argument_group("fleet")
+    fl.add_argument(
+        "--rigs-list",
+        type=_rigs_list,
+        default=None,
+        metavar="N,N,...",
+        help="fleet: rig counts, each against the estimator and the minimal peer "
+        "(default 100,300,1000,3000)",
+    )
+    fl.add_argument(
+        "--fleet-duration-s",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="fleet: length of each run at 10 Hz [s] (default 20)",
+    )
+    fl.add_argument(
+        "--batched-rigs",
+        type=int_at_least(0),
+        default=None,
+        metavar="N",
+        help="fleet: rigs of the batched run through one gateway (default 10000; 0: none)",
+    )
+    fl.add_argument(
+        "--batched-duration-s",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="fleet: length of the batched run [s] (default 20)",
     )
     soak = parser.add_argument_group("soak")
     soak.add_argument(
@@ -634,13 +1118,57 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _rigs_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected rig counts separated by commas, e.g. 100,300,1000"
+        ) from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: every rig count must be >= 1")
+    return values
+
+
 def run(args: argparse.Namespace) -> int:
+    fleet_given = [flag for dest, flag in FLEET_OPTIONS.items() if getattr(args, dest) is not None]
+    if fleet_given and args.benchmark != "fleet":
+        raise UserError(
+            f"{fleet_given[0]} is an option of `soc-hil bench fleet`, "
+            f"not of `bench {args.benchmark}`"
+        )
     if args.benchmark == "soak":
         return run_soak(args)
     given = [flag for dest, flag in SOAK_OPTIONS.items() if getattr(args, dest) is not None]
     if given:
-        raise UserError(f"{given[0]} is an option of `soc-hil bench soak`, not of `bench rig`")
+        raise UserError(
+            f"{given[0]} is an option of `soc-hil bench soak`, not of `bench {args.benchmark}`"
+        )
+    if args.benchmark == "fleet":
+        return run_fleet_bench(args)
     return run_rig(args)
+
+
+def run_fleet_bench(args: argparse.Namespace) -> int:
+    from nodes import fleet
+
+    if args.batched_rigs is not None and args.batched_rigs > fleet.MAX_RIGS:
+        raise UserError(f"bad --batched-rigs {args.batched_rigs}: at most {fleet.MAX_RIGS}")
+    result = fleet.bench_fleet(
+        model=args.model,
+        rigs_list=args.rigs_list or fleet.BENCH_RIGS,
+        duration_s=args.fleet_duration_s or fleet.BENCH_DURATION_S,
+        batched_rigs=fleet.BENCH_BATCHED_RIGS if args.batched_rigs is None else args.batched_rigs,
+        batched_duration_s=args.batched_duration_s or fleet.BENCH_BATCHED_DURATION_S,
+        low_latency=["--low-latency"] if args.low_latency else [],
+    )
+    print(json.dumps(result, indent=2))
+    for name in ("estimator", "minimal"):
+        for row in result[name]["runs"]:
+            print(f"bench fleet: {name}: {fleet.bench_line(row)}", file=sys.stderr)
+    if "batched" in result:
+        print(f"bench fleet: batched: {fleet.bench_line(result['batched'])}", file=sys.stderr)
+    return 0
 
 
 def run_rig(args: argparse.Namespace) -> int:
@@ -656,6 +1184,12 @@ def run_rig(args: argparse.Namespace) -> int:
         }
     with tempfile.TemporaryDirectory(prefix="soc-hil-bench-") as tmp:
         logs = Path(tmp)
+        if not args.skip_ratios:
+            result["same_client"] = measure_same_client(
+                args.model, data, logs, args.ratio_samples, args.b2b_samples
+            )
+            print("bench: the plant in lockstep against the minimal peer ...", file=sys.stderr)
+            result["minimal_lockstep"] = measure_minimal_lockstep(data, logs)
         for transport in ("zenoh", "udp"):
             print(f"bench: {transport} link ...", file=sys.stderr)
             result[transport] = measure_link(
@@ -683,5 +1217,9 @@ def run_rig(args: argparse.Namespace) -> int:
         }
         for k, v in measured.items()
     }
+    if "same_client" in result:
+        ratios = same_client_ratios(result["same_client"], result["zenoh"]["lockstep_per_s"])
+        result["ratios"] = ratios
+        result["targets"].update(ratios)
     print(json.dumps(result, indent=2))
     return 0

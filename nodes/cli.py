@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluator": ("nodes.evaluator.peer", "run the evaluator peer (metrics, recordings)"),
     "demo": ("nodes.demo", "the paper's HIL experiment: 3 peers, 2 layouts, 2 datasets"),
     "bench": ("nodes.bench", "measure round-trip latency and lockstep throughput"),
+    "fleet": ("nodes.fleet", "play N packs (rigs) from one process against an estimator service"),
     "report": ("nodes.evaluator.report", "regenerate report.md and figures of a run"),
     "view": ("nodes.evaluator.view", "open a run's recordings in the rerun viewer"),
     "export": (
