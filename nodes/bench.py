@@ -1221,5 +1221,13 @@ def run_rig(args: argparse.Namespace) -> int:
         ratios = same_client_ratios(result["same_client"], result["zenoh"]["lockstep_per_s"])
         result["ratios"] = ratios
         result["targets"].update(ratios)
+        for name, r in ratios.items():
+            value = "-" if r["measured"] is None else f"{r['measured']:.2f}"
+            bound = ">=" if name.startswith("zenoh_lockstep") else "<="
+            print(
+                f"bench: {name} {value} (target {bound} {r['target']:g}): "
+                f"{'met' if r['met'] else 'NOT met'}",
+                file=sys.stderr,
+            )
     print(json.dumps(result, indent=2))
     return 0

@@ -23,9 +23,12 @@ a phase drawn from --seed (within the first 300 s), and announces the trace's tr
 phase as its run's initial SOC.
 
 Measured per sample: the latency from its send to its estimate's arrival; answered = arrived
-within --deadline-s of its send; late, unanswered, duplicates; how late the client sent against
-its schedule (send lag); the client's own CPU (process CPU seconds per second of wall time).
-Progress goes to stderr; the summary to stdout (readable, or --json).
+within --deadline-s of its send (the answered fraction is of the samples scheduled); late,
+unanswered, duplicates; how late the client sent against its schedule (send lag); the client's
+own CPU (process CPU seconds per second of wall time). A fleet does not wait for its service: a
+measurement the link cannot take is dropped (Zenoh congestion control DROP: it counts as
+unanswered), and a tick the client itself could not send within --deadline-s of its time is
+skipped (counted). Progress goes to stderr; the summary to stdout (readable, or --json).
 
 Examples:
   soc-hil fleet --rigs 100 --duration-s 30 --connect tcp/127.0.0.1:7447
@@ -179,6 +182,45 @@ class Fleet:
     def start(self, i: int) -> RunControl:
         return self.control(i, "start")
 
+    def batch_starts(self) -> tuple:
+        """Every rig's run start as a ``starts`` entry (slot i = rig i)."""
+        from codec.batch import BatchStart
+
+        return tuple(
+            BatchStart(
+                slot=i,
+                rig=self.names[i],
+                run_id=self.run_id(i),
+                dataset=self.traces[int(self.trace_of[i])].name,
+                samples=self.samples,
+                sample_period_s=self.period_s,
+                initial_soc=float(self.initial_soc[i]),
+            )
+            for i in range(self.n)
+        )
+
+    def batch_payload(self, k: int, starts: tuple = ()) -> bytes:
+        """The ``measurement_batch`` of tick k (docs/fleet.md): every rig's sample k, slot i =
+        rig i, message seq k; `starts` in it (give them to tick 0), every rig's end in the
+        last tick's."""
+        from codec.batch import MeasurementBatch, encode_batch
+
+        n = self.n
+        cur, vol, tem = self.tick(k)
+        return encode_batch(
+            MeasurementBatch(
+                seq=k,
+                slot=np.arange(n, dtype="<u4"),
+                sample=np.full(n, k, "<u8"),
+                time_s=np.full(n, (k + 1) * self.period_s),
+                current_A=cur,
+                voltage_V=vol,
+                temperature_C=tem,
+                starts=starts,
+                ends=tuple(range(n)) if k == self.samples - 1 else (),
+            )
+        )
+
     def control(self, i: int, event: str) -> RunControl:
         return RunControl(
             seq=0 if event == "start" else 1,
@@ -251,62 +293,6 @@ def batch_key(gateway: str, direction: str) -> str:
     return f"{ROOT}/{validate_rig(gateway)}/{direction}/batch"
 
 
-def _start_entry(fleet: Fleet, i: int) -> dict:
-    msg = fleet.start(i)
-    return {
-        "slot": i,
-        "rig": fleet.names[i],
-        "run_id": msg.run_id,
-        "dataset": msg.dataset,
-        "samples": msg.samples,
-        "sample_period_s": msg.sample_period_s,
-        "initial_soc": msg.initial_soc,
-        "level": msg.level,
-    }
-
-
-def encode_measurement_batch(
-    seq: int,
-    slot: np.ndarray,
-    sample: np.ndarray,
-    time_s: np.ndarray,
-    current_A: np.ndarray,
-    voltage_V: np.ndarray,
-    temperature_C: np.ndarray,
-    starts: list[dict] | None = None,
-    ends: list[int] | None = None,
-) -> bytes:
-    """One ``measurement_batch`` (docs/fleet.md): columns as little-endian bin values."""
-    msg: dict = {"v": 1, "type": "measurement_batch", "seq": int(seq)}
-    if starts:
-        msg["starts"] = starts
-    if ends:
-        msg["ends"] = [int(x) for x in ends]
-    msg["slot"] = np.ascontiguousarray(slot, "<u4").tobytes()
-    msg["sample"] = np.ascontiguousarray(sample, "<u8").tobytes()
-    for name, col in (
-        ("time_s", time_s),
-        ("current_A", current_A),
-        ("voltage_V", voltage_V),
-        ("temperature_C", temperature_C),
-    ):
-        msg[name] = np.ascontiguousarray(col, "<f8").tobytes()
-    return msgpack.packb(msg, use_bin_type=True)
-
-
-def decode_estimate_rows(payload: bytes) -> tuple[int, np.ndarray, np.ndarray, int, str]:
-    """(seq, slot, sample, dropped, model) of an ``estimate_batch``; ValueError if it is not
-    one."""
-    m = msgpack.unpackb(payload, raw=False)
-    if not isinstance(m, dict) or m.get("type") != "estimate_batch" or m.get("v") != 1:
-        raise ValueError("not an estimate_batch")
-    slot = np.frombuffer(m["slot"], "<u4")
-    sample = np.frombuffer(m["sample"], "<u8")
-    if slot.size != sample.size:
-        raise ValueError("estimate_batch columns of different lengths")
-    return int(m["seq"]), slot, sample, int(m.get("dropped", 0)), str(m.get("model", ""))
-
-
 # --- the client ------------------------------------------------------------------------------
 
 
@@ -341,6 +327,7 @@ class _Record:
         self.duplicates = 0
         self.unexpected = 0  # estimates of an unknown rig or sample, or not estimates
         self.dropped = 0  # batched: rows the estimator reports as not answered
+        self.skipped = 0  # samples not sent: the client was more than the deadline behind
         self.models: dict[str, int] = {}
         self.lock = threading.Lock()
 
@@ -467,17 +454,18 @@ def run_fleet(
         if cfg.batched:
             gw = cfg.gateway_name
 
+            from codec.batch import decode_estimate_batch
+
             def on_batch(sample) -> None:
                 now = time.perf_counter()
                 try:
-                    _seq, slot, smp, dropped, model = decode_estimate_rows(
-                        sample.payload.to_bytes()
-                    )
-                except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+                    msg = decode_estimate_batch(sample.payload.to_bytes())
+                except ValueError:  # DecodeError: not an estimate batch
                     rec.unexpected += 1
                     return
-                rec.dropped += dropped
-                rec.rows(slot, smp, now, model)
+                rec.dropped += msg.dropped
+                rec.unexpected += msg.n_invalid
+                rec.rows(msg.slot[msg.valid], msg.sample[msg.valid], now, msg.model)
 
             entities.append(
                 session.declare_subscriber(
@@ -516,11 +504,15 @@ def run_fleet(
                 )
             )
             t_decl = time.perf_counter()
+            # DROP: a pack samples on whatever the link does; what it cannot take is lost (and
+            # counted unanswered), and an overloaded service cannot slow the fleet down. Not
+            # express: Zenoh batches what is queued (with express, DROP lost ~5 % of 1,000
+            # messages/s here, and every message cost a wake-up of its own)
             pubs = [
                 session.declare_publisher(
                     key(name, "measurement"),
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    express=True,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    express=False,
                 )
                 for name in fleet.names
             ]
@@ -538,9 +530,9 @@ def run_fleet(
             on_phase("start")
         show = _Progress(progress, cfg, rec)
         if cfg.batched:
-            t0 = _send_batched(fleet, pub, rec, stop, show)
+            t0 = _send_batched(fleet, pub, rec, stop, show, cfg.deadline_s)
         else:
-            t0 = _send_per_rig(fleet, session, pubs, rec, stop, show)
+            t0 = _send_per_rig(fleet, session, pubs, rec, stop, show, cfg.deadline_s)
         sent = int(np.isfinite(rec.sent).sum())
         last_send = float(np.nanmax(rec.sent)) if sent else time.perf_counter()
         while rec.received < sent and time.perf_counter() < last_send + cfg.deadline_s:
@@ -572,9 +564,11 @@ def run_fleet(
     )
 
 
-def _send_per_rig(fleet: Fleet, session, pubs, rec: _Record, stop: StopFlag, show) -> float:
+def _send_per_rig(
+    fleet: Fleet, session, pubs, rec: _Record, stop: StopFlag, show, late_s: float
+) -> float:
     """Run starts, then each rig's samples at its offset i/N of each period; returns t0 (the
-    due time of tick 0 [perf_counter s])."""
+    due time of tick 0 [perf_counter s]). A tick due more than `late_s` ago is skipped."""
     for i in range(fleet.n):
         session.put(key(fleet.names[i], "run"), encode(fleet.start(i)))
     pack = measurement_packer()
@@ -588,6 +582,9 @@ def _send_per_rig(fleet: Fleet, session, pubs, rec: _Record, stop: StopFlag, sho
         if stop.is_set():
             break
         tick = t0 + k * period
+        if clock() - tick > late_s:  # the client cannot keep up: skip, do not pile up
+            rec.skipped += n
+            continue
         cur, vol, tem = (c.tolist() for c in fleet.tick(k))
         t_s = (k + 1) * period
         i = 0
@@ -607,34 +604,25 @@ def _send_per_rig(fleet: Fleet, session, pubs, rec: _Record, stop: StopFlag, sho
     return t0
 
 
-def _send_batched(fleet: Fleet, pub, rec: _Record, stop: StopFlag, show) -> float:
-    """One measurement_batch per tick (starts in the first, ends in the last); returns t0."""
+def _send_batched(fleet: Fleet, pub, rec: _Record, stop: StopFlag, show, late_s: float) -> float:
+    """One measurement_batch per tick (starts in the first, ends in the last); returns t0.
+    A tick due more than `late_s` ago is skipped (never the first or the last)."""
     n, period = fleet.n, fleet.period_s
-    slot = np.arange(n, dtype="<u4")
-    starts = [_start_entry(fleet, i) for i in range(n)]
+    starts = fleet.batch_starts()
     t0 = time.perf_counter() + period
     for k in range(fleet.samples):
         if stop.is_set():
             break
-        cur, vol, tem = fleet.tick(k)
-        t_s = (k + 1) * period
-        payload = encode_measurement_batch(
-            k,
-            slot,
-            np.full(n, k, "<u8"),
-            np.full(n, t_s),
-            cur,
-            vol,
-            tem,
-            starts=starts if k == 0 else None,
-            ends=list(range(n)) if k == fleet.samples - 1 else None,
-        )
+        if 0 < k < fleet.samples - 1 and time.perf_counter() - (t0 + k * period) > late_s:
+            rec.skipped += n
+            continue
+        payload = fleet.batch_payload(k, starts if k == 0 else ())
         delay = t0 + k * period - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
         rec.sent[:, k] = time.perf_counter()
         pub.put(payload)
-        show(t_s, n * (k + 1))
+        show((k + 1) * period, n * (k + 1))
     return t0
 
 
@@ -674,9 +662,11 @@ def summarize(
         "rig_prefix": cfg.rig_prefix,
         "seed": cfg.seed,
         "deadline_s": cfg.deadline_s,
+        "scheduled": sent + rec.skipped,
         "sent": sent,
+        "skipped": rec.skipped,
         "answered": n_answered,
-        "answered_fraction": n_answered / sent if sent else None,
+        "answered_fraction": n_answered / (sent + rec.skipped) if sent else None,
         "late": int(received.sum()) - n_answered,
         "unanswered": int((sent_mask & ~received).sum()),
         "duplicates": rec.duplicates,
@@ -710,7 +700,8 @@ def readable(s: dict) -> str:
     return "\n".join(
         [
             f"fleet: {s['rigs']} rigs x {s['rate_hz']:g} Hz for {s['duration_s']:g} s over {via} "
-            f"(prefix {s['rig_prefix']}, seed {s['seed']}): {s['sent']} samples sent",
+            f"(prefix {s['rig_prefix']}, seed {s['seed']}): {s['sent']} samples sent, "
+            f"{s['skipped']} skipped",
             f"  answered within {s['deadline_s']:g} s: {s['answered']} "
             f"({'-' if frac is None else f'{100 * frac:.3f}'} %), late {s['late']}, "
             f"unanswered {s['unanswered']}, duplicates {s['duplicates']}, "

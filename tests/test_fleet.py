@@ -9,7 +9,6 @@ import json
 import subprocess
 import sys
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -18,7 +17,6 @@ from nodes import cli
 from nodes.fleet import (
     MINIMAL_PEER,
     FleetConfig,
-    encode_measurement_batch,
     measurement_packer,
     plan_fleet,
     rig_names,
@@ -77,7 +75,7 @@ def _check_complete(s: dict, rigs: int, samples: int) -> None:
     assert s["sent"] == rigs * samples, s
     assert s["answered"] == s["sent"] and s["answered_fraction"] == 1.0, s
     assert s["late"] == 0 and s["unanswered"] == 0, s
-    assert s["duplicates"] == 0 and s["unexpected"] == 0, s
+    assert s["duplicates"] == 0 and s["unexpected"] == 0 and s["skipped"] == 0, s
     assert s["rigs_all_answered"] == rigs, s
     lat = s["latency_ms"]
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"] < 2000.0, lat
@@ -143,25 +141,25 @@ def test_the_measurement_bytes_are_the_codecs_canonical_ones():
     assert Decoder(Measurement).decode(raw) == msg
 
 
-def test_a_measurement_batch_follows_docs_fleet():
-    n = 3
-    raw = encode_measurement_batch(
-        7,
-        np.arange(n),
-        np.full(n, 4),
-        np.full(n, 0.5),
-        np.array([1.0, -2.0, 3.0]),
-        np.full(n, 50.0),
-        np.full(n, 25.0),
-        starts=[{"slot": 0, "rig": "fleet-0000"}],
-        ends=[2],
+@pytest.mark.skipif(importlib.util.find_spec("codec.batch") is None, reason="no codec.batch")
+def test_the_batches_carry_every_rig_with_the_starts_first_and_the_ends_last():
+    from codec.batch import decode_measurement_batch
+
+    f = plan_fleet(4, seed=5, duration_s=0.3, traces=1)  # 3 ticks
+    first, middle, last = (
+        decode_measurement_batch(f.batch_payload(k, f.batch_starts() if k == 0 else ()))
+        for k in range(3)
     )
-    m = msgpack.unpackb(raw)
-    assert (m["v"], m["type"], m["seq"], m["ends"]) == (1, "measurement_batch", 7, [2])
-    assert list(np.frombuffer(m["slot"], "<u4")) == [0, 1, 2]
-    assert list(np.frombuffer(m["sample"], "<u8")) == [4, 4, 4]
-    assert list(np.frombuffer(m["current_A"], "<f8")) == [1.0, -2.0, 3.0]
-    assert len(m["time_s"]) == len(m["voltage_V"]) == len(m["temperature_C"]) == 8 * n
+    assert [st.rig for st in first.starts] == f.names and [st.slot for st in first.starts] == [
+        0, 1, 2, 3
+    ]  # fmt: skip
+    assert first.starts[1].run_control() == f.start(1)
+    assert not middle.starts and not middle.ends and not last.starts
+    assert last.ends == (0, 1, 2, 3) and not first.ends
+    for k, m in enumerate((first, middle, last)):
+        assert m.seq == k and list(m.slot) == [0, 1, 2, 3] and list(m.sample) == [k] * 4
+        assert np.array_equal(m.current_A, f.tick(k)[0]) and m.n_invalid == 0
+        assert np.allclose(m.time_s, (k + 1) * 0.1)
 
 
 @pytest.mark.timeout(30)
