@@ -955,7 +955,9 @@ def bench_one(server: _Server, cfg: FleetConfig, fleet: Fleet | None = None) -> 
 def _row(s: dict) -> dict:
     keys = (
         "rigs",
+        "scheduled",
         "sent",
+        "skipped",
         "answered_fraction",
         "late",
         "unanswered",

@@ -207,3 +207,42 @@ def test_the_fleet_estimator_answers_every_rig_once_on_its_own_key(fleet_estimat
     assert batched["mode"] == "batched" and batched["gateway"] == "fleet-gw"
     assert batched["dropped_by_estimator"] == 0
     assert batched["latency_ms"]["p99"] < 500.0, batched["latency_ms"]
+
+
+@needs_fleet_estimator
+@pytest.mark.timeout(90)
+def test_bench_fleet_reports_both_peers_and_the_batched_run(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "nodes.cli", "bench", "fleet", "--rigs-list", "4,8",
+         "--fleet-duration-s", "1", "--batched-rigs", "16", "--batched-duration-s", "1"],
+        capture_output=True,
+        text=True,
+        timeout=80,
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)
+    for name in ("estimator", "minimal"):
+        assert [row["rigs"] for row in r[name]["runs"]] == [4, 8], r[name]
+        assert r[name]["largest_all_answered"] == 8, r[name]
+        for row in r[name]["runs"]:
+            assert row["answered_fraction"] == 1.0 and row["duplicates"] == 0, row
+            assert row["server_cpu_per_s_per_rig"] > 0 and row["latency_ms"]["p99"] > 0, row
+    assert r["batched"]["rigs"] == 16 and r["batched"]["answered_fraction"] == 1.0, r["batched"]
+    assert r["batched"]["target"] == {"all_answered": True, "latency_p99_ms": 50.0}
+    assert "bench fleet: minimal: 8 rigs: answered 100.000 %" in proc.stderr
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["bench", "--rigs-list", "3"], "--rigs-list is an option of `soc-hil bench fleet`"),
+        (["bench", "fleet", "--minutes", "1"], "--minutes is an option of `soc-hil bench soak`"),
+        (["bench", "fleet", "--rigs-list", "10,x"], "argument --rigs-list: '10,x': expected"),
+        (["bench", "fleet", "--batched-rigs", "200000"], "bad --batched-rigs 200000: at most"),
+    ],
+)
+def test_bad_bench_fleet_arguments_name_the_value(argv, message, capsys):
+    assert cli.main(argv) == 2
+    assert message in capsys.readouterr().err
