@@ -41,11 +41,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from codec.keys import is_rig_pattern, validate_rig
 from codec.messages import SOC_ESTIMATE_RANGE, Decoder, Estimate, Measurement, RunControl, encode
-from nodes.argtypes import fraction, int_at_least
+from nodes.argtypes import fraction, int_at_least, positive_float
 from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
 from nodes.estimator.base import check_initial_soc
+from nodes.estimator.fleet import DEFAULT_IDLE_TIMEOUT_S
 from nodes.runtime import (
     PLANT_GONE_GRACE_S,
     CpuLatencyQos,
@@ -366,6 +368,31 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-state", action="store_true", help="store nothing (a restart starts afresh)"
     )
+    fleet = parser.add_argument_group(
+        "fleet (--rig PATTERN: every matching rig and gateway; see docs/fleet.md)"
+    )
+    fleet.add_argument(
+        "--idle-timeout-s",
+        type=positive_float,
+        default=DEFAULT_IDLE_TIMEOUT_S,
+        metavar="S",
+        help="forget a rig after S seconds without a message (default %(default)g)",
+    )
+    fleet.add_argument(
+        "--shard",
+        type=shard_arg,
+        default=None,
+        metavar="K/N",
+        help="serve the rigs of shard K of N (1 <= K <= N): rigs are split over the live shards "
+        "by rendezvous hashing of their names, and move when a shard leaves or returns",
+    )
+    fleet.add_argument(
+        "--shard-group",
+        type=_group,
+        default="default",
+        metavar="NAME",
+        help="the shards that split one fleet (default %(default)s)",
+    )
     parser.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     add_low_latency_arg(parser)
     add_transport_args(parser)
@@ -418,9 +445,73 @@ def serve(
             break
 
 
+def shard_arg(text: str) -> tuple[int, int]:
+    """``K/N`` -> (K, N), 1 <= K <= N."""
+    k, sep, n = text.partition("/")
+    if sep and k.isdigit() and n.isdigit() and 1 <= int(k) <= int(n):
+        return int(k), int(n)
+    raise argparse.ArgumentTypeError(f"bad --shard {text!r}: expected K/N with 1 <= K <= N")
+
+
+def _group(text: str) -> str:
+    try:
+        return validate_rig(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"bad --shard-group {text!r}: use 1-64 characters from A-Z a-z 0-9 _ . -"
+        ) from None
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    """``--rig PATTERN`` or ``--shard``: one process for many rigs (nodes.estimator.fleet_peer)."""
+    from nodes.estimator.fleet import FleetEstimator, ShardRing
+    from nodes.estimator.fleet_peer import FleetPeer
+
+    if args.transport != "zenoh":
+        raise UserError("a fleet (--rig PATTERN or --shard) is served over --transport zenoh")
+    if args.state_dir is not None:
+        raise UserError(
+            "--state-dir is for one rig; a fleet keeps no state on disk (shards take over a "
+            "rig from its last published estimate)"
+        )
+    ring = ShardRing(args.shard[0]) if args.shard else None
+    holder: list[FleetPeer] = []
+    try:
+        fleet = FleetEstimator(
+            args.model,
+            args.initial_soc,
+            idle_timeout_s=args.idle_timeout_s,
+            owns=lambda route: holder[0].owns(route),
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        raise UserError(f"bad --model {args.model!r}: {exc}") from None
+    stop = StopFlag().install()
+    with (
+        CpuLatencyQos(args.low_latency),
+        open_transport(args, role="estimator", fleet=True) as transport,
+    ):
+        peer = FleetPeer(transport, fleet, ring=ring, group=args.shard_group)
+        holder.append(peer)
+        log.info(
+            "estimator %s serving rigs %r over zenoh%s",
+            fleet.model_id,
+            args.rig,
+            f" as shard {args.shard[0]}/{args.shard[1]}" if args.shard else "",
+        )
+        peer.serve(stop, args.runs, args.ready_file)
+        log.info(
+            "estimator done: %s transport %s",
+            json.dumps(peer.stats()),
+            json.dumps(transport.stats()),
+        )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from nodes import paths
 
+    if is_rig_pattern(args.rig) or args.shard is not None:
+        return run_fleet(args)
     try:
         store = (
             None

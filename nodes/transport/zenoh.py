@@ -388,6 +388,21 @@ class ZenohTransport:
                     with contextlib.suppress(Exception):  # session closing: nothing to release
                         pub._pub.undeclare()
 
+    def subscribe_key(
+        self, key_expr: str, name: str, callback: Callback, *, max_bytes: int = MAX_PAYLOAD_BYTES
+    ) -> None:
+        """Call `callback(payload)` for every sample on `key_expr` (outside the rig's streams,
+        e.g. the shards' handoffs), in a Zenoh callback thread; counted under `name`."""
+        counters = self._counters.setdefault(name, StreamCounters())
+        delivery = Delivery(name, callback, counters, self._limiter, max_bytes)
+        handler = zenoh.handlers.Callback(
+            lambda sample: delivery(sample.payload.to_bytes()), indirect=True
+        )
+        with self._lock:
+            self._check_open()
+            self._deliveries.append(delivery)
+            self._entities.append(self.session.declare_subscriber(key_expr, handler))
+
     def declare_token(self, key_expr: str) -> None:
         """Hold a liveliness token on `key_expr` until `close()` (e.g. a shard's)."""
         with self._lock:

@@ -1,0 +1,577 @@
+"""Serving many rigs from one estimator: per-rig runs, batched stepping, rigs moving between
+shards. Pure logic (no sockets): the fleet peer (`nodes.estimator.peer`) feeds it messages.
+
+A rig is known by a *key*: its name for the per-rig streams, ``<gateway>#<slot>`` for a row of a
+gateway's batch stream (``#`` is not a rig-name character, so the two never collide). Its *route*
+is what shards split on: the rig name, or the gateway's (a gateway's rigs stay together).
+
+- A run start creates the rig's record; the rig gets a slot in the batch stepper of its run's
+  level when this process serves it (``owns(route)``), else the record only follows the
+  estimates another shard publishes (``follow``), so that it can take the rig over from the last
+  one. A run end, or ``idle_timeout_s`` without a message, frees the record and its slot.
+- `step` answers a tick's measurements: resends (the same ``seq`` as the rig's last) from the
+  cache, older ones dropped, the rest stepped together as arrays, one `BatchStepper.step` call
+  per level per round (a rig with two samples in one tick is stepped in two rounds, in order).
+  The results are bit-identical to stepping each rig alone (`nodes.estimator.batch`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from codec.messages import SOC_ESTIMATE_RANGE, RunControl
+from nodes.estimator.base import check_initial_soc
+
+log = logging.getLogger(__name__)
+
+#: a rig without any message for this long [s] is forgotten (its plant is gone)
+DEFAULT_IDLE_TIMEOUT_S = 10.0
+
+
+@dataclass(slots=True)
+class FleetRig:
+    """What the fleet keeps per rig (one pack): a few numbers, plus a stepper slot if served."""
+
+    name: str  #: the rig's name (logs)
+    route: str  #: what shards split on: the rig name, or its gateway's
+    run_id: str
+    level: str
+    sample_period_s: float
+    initial_soc: float
+    slot: int | None = None  #: in the stepper of its level; None = served elsewhere (or refused)
+    last_seq: int | None = None
+    last_time_s: float | None = None
+    last_soc: float | None = None
+    last_seen_s: float = 0.0
+
+
+@dataclass
+class FleetCounters:
+    answered: int = 0
+    resent: int = 0  #: answered again from the cache (the same seq as the last)
+    stale: int = 0  #: older than the rig's last sample: dropped
+    before_start: int = 0  #: no run known for the rig: dropped
+    not_served: int = 0  #: the rig is served by another shard: left to it
+    refused: int = 0  #: runs of a level the model does not run at
+    clipped: int = 0
+    runs_started: int = 0
+    runs_ended: int = 0
+    expired: int = 0  #: rigs forgotten after the idle timeout
+    taken: int = 0  #: rigs taken over from another shard
+    released: int = 0  #: rigs handed to another shard
+    batches: int = 0  #: stepper calls
+    batch_rows: int = 0  #: rows stepped in them
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True, slots=True)
+class Answer:
+    """One estimate to publish: the rig's key, the measurement's seq and time, the SOC."""
+
+    key: str
+    seq: int
+    time_s: float
+    soc: float
+
+
+@dataclass
+class Row:
+    """One measurement of a tick (the fleet peer builds these from either stream form)."""
+
+    key: str
+    seq: int
+    time_s: float
+    current_A: float
+    voltage_V: float
+    temperature_C: float
+
+
+class FleetEstimator:
+    """Runs and estimator state of every rig one process serves (module docstring)."""
+
+    def __init__(
+        self,
+        model_spec: str,
+        initial_soc_override: float | None = None,
+        *,
+        idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+        make_batch: Callable | None = None,
+        owns: Callable[[str], bool] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if make_batch is None:
+            from nodes.estimator.batch import make_batch
+        self._make_batch = make_batch
+        self._spec = model_spec
+        self._override = (
+            None if initial_soc_override is None else check_initial_soc(initial_soc_override)
+        )
+        self.idle_timeout_s = float(idle_timeout_s)
+        self._owns = owns or (lambda route: True)
+        self._clock = clock
+        first = make_batch(model_spec)
+        self.model_id: str = first.model_id
+        self._steppers = {first.level: first}
+        self._refused_levels: set[str] = set()
+        self.rigs: dict[str, FleetRig] = {}
+        self.gateways: dict[str, GatewayRuns] = {}
+        self.counters = FleetCounters()
+
+    def gateway(self, name: str) -> GatewayRuns:
+        """The runs of gateway `name` (created at its first message)."""
+        gw = self.gateways.get(name)
+        if gw is None:
+            gw = self.gateways[name] = GatewayRuns(name, self._stepper)
+        gw.last_seen_s = self._clock()
+        return gw
+
+    def owns(self, route: str) -> bool:
+        return self._owns(route)
+
+    # --- steppers per level ------------------------------------------------------------------
+    def _stepper(self, level: str):
+        """The stepper of `level`, or None if the model does not run at it."""
+        st = self._steppers.get(level)
+        if st is None and level not in self._refused_levels:
+            st = self._make_batch(self._spec, level=level)
+            if st.level == level:
+                self._steppers[level] = st
+            else:
+                self._refused_levels.add(level)
+                st = None
+        return st
+
+    def _free_slot(self, rig: FleetRig) -> None:
+        if rig.slot is not None:
+            self._steppers[rig.level].free(rig.slot)
+            rig.slot = None
+
+    def _serve(self, rig: FleetRig, soc: float) -> bool:
+        """Give `rig` a slot started from `soc`; False if its level is refused."""
+        st = self._stepper(rig.level)
+        if st is None:
+            return False
+        rig.slot = st.add(check_initial_soc(min(max(soc, 0.0), 1.0)))
+        return True
+
+    # --- runs --------------------------------------------------------------------------------
+    def start(self, key: str, name: str, route: str, msg: RunControl) -> None:
+        """A run start (or a repeated announcement of the run in progress) for rig `key`."""
+        now = self._clock()
+        rig = self.rigs.get(key)
+        if rig is not None and rig.run_id == msg.run_id:
+            rig.last_seen_s = now
+            return
+        if rig is not None:
+            self._free_slot(rig)
+        soc0 = self._override if self._override is not None else msg.initial_soc
+        rig = self.rigs[key] = FleetRig(
+            name=name,
+            route=route,
+            run_id=msg.run_id,
+            level=msg.level,
+            sample_period_s=msg.sample_period_s,
+            initial_soc=soc0,
+            last_seen_s=now,
+        )
+        self.counters.runs_started += 1
+        if self._owns(route) and not self._serve(rig, soc0):
+            self.counters.refused += 1
+            log.error(
+                "rig %s: run %s refused: its data is %s-level and model %s is not",
+                name,
+                msg.run_id,
+                msg.level,
+                self.model_id,
+            )
+
+    def end(self, key: str, run_id: str | None = None) -> bool:
+        """The rig's run ended (`run_id` None: whatever run it has). True if one was known."""
+        rig = self.rigs.get(key)
+        if rig is None or (run_id is not None and rig.run_id != run_id):
+            return False
+        self._free_slot(rig)
+        del self.rigs[key]
+        self.counters.runs_ended += 1
+        return True
+
+    def expire(self) -> list[str]:
+        """Forget the rigs idle for longer than the idle timeout; returns their keys."""
+        limit = self._clock() - self.idle_timeout_s
+        gone = [k for k, r in self.rigs.items() if r.last_seen_s < limit]
+        for k in gone:
+            self._free_slot(self.rigs.pop(k))
+        for name in [g for g, gw in self.gateways.items() if gw.last_seen_s < limit]:
+            self.counters.expired += self.gateways.pop(name).free_all()
+        self.counters.expired += len(gone)
+        return gone
+
+    # --- serving -----------------------------------------------------------------------------
+    def step(self, rows: Iterable[Row]) -> list[Answer]:
+        """Answers to a tick's measurements, in the order of `rows` within each round."""
+        now = self._clock()
+        c = self.counters
+        answers: list[Answer] = []
+        rounds: list[list[tuple[Row, FleetRig]]] = []
+        seen: dict[str, int] = {}
+        for row in rows:
+            rig = self.rigs.get(row.key)
+            if rig is None:
+                c.before_start += 1
+                continue
+            rig.last_seen_s = now
+            if rig.slot is None:
+                if self._owns(rig.route):
+                    c.before_start += 1  # a refused run
+                else:
+                    c.not_served += 1
+                continue
+            k = seen.get(row.key, 0)
+            seen[row.key] = k + 1
+            if k == len(rounds):
+                rounds.append([])
+            rounds[k].append((row, rig))
+        lo, hi = SOC_ESTIMATE_RANGE
+        for batch in rounds:
+            by_level: dict[str, list[tuple[Row, FleetRig]]] = {}
+            for row, rig in batch:
+                if rig.last_seq is not None:
+                    if row.seq == rig.last_seq:
+                        c.resent += 1
+                        answers.append(Answer(row.key, row.seq, row.time_s, rig.last_soc))
+                        continue
+                    if row.seq < rig.last_seq:
+                        c.stale += 1
+                        continue
+                by_level.setdefault(rig.level, []).append((row, rig))
+            for level, items in by_level.items():
+                n = len(items)
+                slots = np.fromiter((rig.slot for _, rig in items), dtype=np.intp, count=n)
+                cols = np.array(
+                    [
+                        (
+                            row.current_A,
+                            row.voltage_V,
+                            row.temperature_C,
+                            rig.sample_period_s
+                            if rig.last_time_s is None
+                            else row.time_s - rig.last_time_s,
+                        )
+                        for row, rig in items
+                    ],
+                    dtype=np.float64,
+                ).reshape(n, 4)
+                socs = self._steppers[level].step(
+                    slots, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3]
+                )
+                c.batches += 1
+                c.batch_rows += n
+                for (row, rig), soc in zip(items, socs.tolist(), strict=True):
+                    if not math.isfinite(soc):
+                        log.error(
+                            "rig %s: non-finite SOC at seq %d: not answered", rig.name, row.seq
+                        )
+                        continue
+                    if not lo <= soc <= hi:  # a diverged estimate must still be scored
+                        c.clipped += 1
+                        soc = min(max(soc, lo), hi)
+                    rig.last_seq, rig.last_time_s, rig.last_soc = row.seq, row.time_s, soc
+                    answers.append(Answer(row.key, row.seq, row.time_s, soc))
+        c.answered += len(answers)
+        return answers
+
+    # --- shards ------------------------------------------------------------------------------
+    def follow(self, key: str, seq: int, time_s: float, soc: float) -> None:
+        """An estimate another shard published for rig `key` (kept to take the rig over)."""
+        rig = self.rigs.get(key)
+        if rig is None or rig.slot is not None:
+            return
+        rig.last_seen_s = self._clock()
+        if rig.last_seq is None or seq > rig.last_seq:
+            rig.last_seq, rig.last_time_s, rig.last_soc = seq, time_s, soc
+
+    def state_of(self, key: str) -> tuple[int, float, float] | None:
+        """(seq, time_s, soc) of the rig's last estimate, if any."""
+        rig = self.rigs.get(key)
+        if rig is None or rig.last_seq is None:
+            return None
+        return rig.last_seq, rig.last_time_s, rig.last_soc
+
+    def export(self, key: str) -> list | None:
+        """A rig's run and last estimate, for a handoff to another shard (see `adopt`)."""
+        r = self.rigs.get(key)
+        if r is None or r.last_seq is None:
+            return None
+        return [
+            r.last_seq,
+            r.last_time_s,
+            r.last_soc,
+            r.run_id,
+            r.level,
+            r.sample_period_s,
+            r.initial_soc,
+            r.name,
+            r.route,
+        ]
+
+    def adopt(self, key: str, record: list) -> tuple[int, float, float]:
+        """The record of a handoff: creates the rig if this process never saw its run start;
+        returns (seq, time_s, soc) of its last estimate. ValueError if malformed."""
+        seq, time_s, soc, run_id, level, period_s, soc0, name, route = record
+        seq, time_s, soc = int(seq), float(time_s), float(soc)
+        if key not in self.rigs:
+            msg = RunControl(
+                0, "start", str(run_id), "handoff", 0, float(period_s), float(soc0), str(level)
+            )
+            rig = self.rigs[key] = FleetRig(
+                name=str(name),
+                route=str(route),
+                run_id=msg.run_id,
+                level=msg.level,
+                sample_period_s=msg.sample_period_s,
+                initial_soc=msg.initial_soc,
+                last_seen_s=self._clock(),
+            )
+            rig.last_seq, rig.last_time_s, rig.last_soc = seq, time_s, soc
+        return seq, time_s, soc
+
+    def reassign(self, handed: dict[str, tuple[int, float, float]] | None = None) -> dict:
+        """Apply a change of ownership: rigs this process now owns get a slot, started from the
+        last estimate known for them (a handoff's in `handed`, else the followed one, else the
+        run's initial SOC); rigs it no longer owns give theirs up. Returns
+        ``{"taken": [keys], "released": [keys]}``."""
+        taken, released = [], []
+        for key, rig in self.rigs.items():
+            mine = self._owns(rig.route)
+            if mine and rig.slot is None:
+                if handed and key in handed:
+                    rig.last_seq, rig.last_time_s, rig.last_soc = handed[key]
+                soc = rig.last_soc if rig.last_soc is not None else rig.initial_soc
+                if self._serve(rig, soc):
+                    taken.append(key)
+            elif not mine and rig.slot is not None:
+                self._free_slot(rig)
+                released.append(key)
+        for name, gw in self.gateways.items():
+            if self._owns(name):
+                if gw.take_all():
+                    taken.append(name)
+            elif gw.release_all():
+                released.append(name)
+        self.counters.taken += len(taken)
+        self.counters.released += len(released)
+        return {"taken": taken, "released": released}
+
+
+@dataclass
+class ShardRing:
+    """Rendezvous (highest random weight) hashing of routes over the live shards: each route
+    goes to the live shard with the highest ``blake2b(shard, route)``; when a shard leaves, only
+    its routes move, and they come back when it returns."""
+
+    me: int
+    live: set[int] = field(default_factory=set)
+    _cache: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.live.add(self.me)
+
+    def set_live(self, live: Iterable[int]) -> None:
+        """The shards alive now (this one always is)."""
+        self.live = {*live, self.me}
+        self._cache.clear()
+
+    @staticmethod
+    def weight(shard: int, route: str) -> int:
+        h = hashlib.blake2b(f"{shard}/{route}".encode(), digest_size=8).digest()
+        return int.from_bytes(h, "big")
+
+    def owner(self, route: str) -> int:
+        k = self._cache.get(route)
+        if k is None:
+            if len(self._cache) > 100_000:  # routes come and go: bounded
+                self._cache.clear()
+            k = self._cache[route] = max(self.live, key=lambda s: (self.weight(s, route), s))
+        return k
+
+    def owns(self, route: str) -> bool:
+        return self.owner(route) == self.me
+
+
+#: a gateway's slot numbers index arrays: they must be below this
+MAX_GATEWAY_SLOTS = 1 << 20
+
+
+class GatewayRuns:
+    """The rigs of one gateway's batch stream, kept as arrays indexed by the gateway's slot, so
+    that a tick of thousands of rigs is classified and stepped without a Python loop per row.
+
+    Same rules as `FleetEstimator.step`: resends answered from the cache, older samples dropped,
+    the rest stepped together (one call per level present)."""
+
+    _LEVELS = ("pack", "cell")
+
+    def __init__(self, name: str, stepper_of: Callable[[str], object | None]) -> None:
+        self.name = name
+        self._stepper_of = stepper_of
+        n = 0
+        self.active = np.zeros(n, dtype=bool)
+        self.served = np.zeros(n, dtype=bool)  # has a stepper slot (this shard serves it)
+        self.step_slot = np.zeros(n, dtype=np.intp)
+        self.level = np.zeros(n, dtype=np.int8)
+        self.has_last = np.zeros(n, dtype=bool)
+        self.last_seq = np.zeros(n, dtype=np.uint64)
+        self.last_time_s = np.zeros(n)
+        self.last_soc = np.zeros(n)
+        self.period_s = np.zeros(n)
+        self.initial_soc = np.zeros(n)
+        self.run_id: dict[int, str] = {}
+        self.rig_name: dict[int, str] = {}
+        self.last_seen_s = 0.0
+
+    def _grow(self, size: int) -> None:
+        old = len(self.active)
+        if size <= old:
+            return
+        new = max(size, 2 * old, 64)
+        for name in (
+            "active",
+            "served",
+            "step_slot",
+            "level",
+            "has_last",
+            "last_seq",
+            "last_time_s",
+            "last_soc",
+            "period_s",
+            "initial_soc",
+        ):
+            a = getattr(self, name)
+            b = np.zeros(new, dtype=a.dtype)
+            b[:old] = a
+            setattr(self, name, b)
+
+    def __len__(self) -> int:
+        return int(self.active.sum())
+
+    def start(self, slot: int, rig: str, msg: RunControl, serve: bool) -> bool:
+        """(Re)start the run of `slot`; False if refused (level, or slot out of range)."""
+        if not 0 <= slot < MAX_GATEWAY_SLOTS or msg.level not in self._LEVELS:
+            return False
+        self._grow(slot + 1)
+        if self.active[slot] and self.run_id.get(slot) == msg.run_id:
+            return True  # a repeated announcement
+        self.free(slot)
+        self.active[slot] = True
+        self.level[slot] = self._LEVELS.index(msg.level)
+        self.period_s[slot] = msg.sample_period_s
+        self.initial_soc[slot] = msg.initial_soc
+        self.has_last[slot] = False
+        self.run_id[slot] = msg.run_id
+        self.rig_name[slot] = rig
+        return self.serve(slot, msg.initial_soc) if serve else True
+
+    def serve(self, slot: int, soc: float) -> bool:
+        st = self._stepper_of(self._LEVELS[self.level[slot]])
+        if st is None:
+            return False
+        self.step_slot[slot] = st.add(check_initial_soc(min(max(soc, 0.0), 1.0)))
+        self.served[slot] = True
+        return True
+
+    def unserve(self, slot: int) -> None:
+        if self.served[slot]:
+            self._stepper_of(self._LEVELS[self.level[slot]]).free(int(self.step_slot[slot]))
+            self.served[slot] = False
+
+    def free(self, slot: int) -> None:
+        if 0 <= slot < len(self.active) and self.active[slot]:
+            self.unserve(slot)
+            self.active[slot] = False
+            self.run_id.pop(slot, None)
+            self.rig_name.pop(slot, None)
+
+    def free_all(self) -> int:
+        slots = np.flatnonzero(self.active)
+        for s in slots.tolist():
+            self.free(s)
+        return len(slots)
+
+    def step(
+        self, slot, sample, time_s, current_A, voltage_V, temperature_C, valid, counters
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Row indices answered (in request order) and their SOC, for one measurement batch
+        (columns of shape (n,); `valid` the decoder's per-row mask)."""
+        slot = np.asarray(slot, dtype=np.int64)
+        n = len(slot)
+        inside = slot < len(self.active)
+        s = np.where(inside, slot, 0)
+        known = inside & self.active[s] & self.served[s] & valid
+        has = known & self.has_last[s]
+        sample = np.asarray(sample, dtype=np.uint64)
+        resend = has & (sample == self.last_seq[s])
+        stale = has & (sample < self.last_seq[s])
+        fresh = known & ~resend & ~stale
+        counters.before_start += int(n - known.sum())
+        counters.resent += int(resend.sum())
+        counters.stale += int(stale.sum())
+        soc = np.where(resend, self.last_soc[s], np.nan)
+        lo, hi = SOC_ESTIMATE_RANGE
+        for code, level in enumerate(self._LEVELS):
+            rows = np.flatnonzero(fresh & (self.level[s] == code))
+            if not len(rows):
+                continue
+            g = s[rows]
+            dt = np.where(self.has_last[g], time_s[rows] - self.last_time_s[g], self.period_s[g])
+            out = self._stepper_of(level).step(
+                self.step_slot[g], current_A[rows], voltage_V[rows], temperature_C[rows], dt
+            )
+            counters.batches += 1
+            counters.batch_rows += len(rows)
+            out_of_range = ~((out >= lo) & (out <= hi))
+            counters.clipped += int((out_of_range & np.isfinite(out)).sum())
+            out = np.clip(out, lo, hi)  # NaN stays NaN: dropped below
+            ok = np.isfinite(out)
+            g, rows, out = g[ok], rows[ok], out[ok]
+            self.has_last[g] = True
+            self.last_seq[g] = sample[rows]
+            self.last_time_s[g] = time_s[rows]
+            self.last_soc[g] = out
+            soc[rows] = out
+        answered = np.flatnonzero(~np.isnan(soc))
+        counters.answered += len(answered)
+        return answered, soc[answered]
+
+    def follow(self, slot, sample, time_s, soc) -> None:
+        """Estimates another shard published for this gateway (to take it over from them)."""
+        slot = np.asarray(slot, dtype=np.int64)
+        ok = slot < len(self.active)
+        slot = slot[ok]
+        ok = self.active[slot] & ~self.served[slot]
+        g = slot[ok]
+        self.has_last[g] = True
+        self.last_seq[g] = np.asarray(sample)[ok]
+        self.last_time_s[g] = np.asarray(time_s)[ok]
+        self.last_soc[g] = np.asarray(soc)[ok]
+
+    def take_all(self) -> int:
+        """Serve every active slot, from its last followed estimate (or its initial SOC)."""
+        slots = np.flatnonzero(self.active & ~self.served)
+        for s in slots.tolist():
+            self.serve(s, self.last_soc[s] if self.has_last[s] else self.initial_soc[s])
+        return len(slots)
+
+    def release_all(self) -> int:
+        slots = np.flatnonzero(self.served)
+        for s in slots.tolist():
+            self.unserve(s)
+        return len(slots)

@@ -1,0 +1,331 @@
+"""The estimator peer for a fleet: ``soc-hil estimator --rig PATTERN`` (and ``--shard K/N``).
+
+A thin loop around `nodes.estimator.fleet` (see docs/fleet.md):
+
+- per-rig streams of every rig matching the pattern: run messages and measurements are decoded
+  on Zenoh's receiving thread; measurements queue for a stepping thread that takes everything
+  queued at once, steps it as one batch and publishes one estimate per measurement on that
+  rig's key (under load, batches grow by themselves);
+- batch streams of every matching gateway: one measurement batch -> one estimate batch, stepped
+  as arrays;
+- shards: each holds the liveliness token ``soc-hil/@shards/<group>/<K>``; rigs (and gateways)
+  go to the live shard of highest rendezvous weight. Every shard follows all estimates, so when
+  a shard's token goes the others take its rigs at once, each from its last published estimate.
+  A shard that (re)joins serves nothing for `JOIN_GRACE_S`: the shards that held its rigs stop
+  answering them when they see its token and hand each one over with its last estimate
+  (``soc-hil/@shards/<group>/handoff``), so no measurement is answered twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import msgpack
+import numpy as np
+
+from codec.keys import ROOT
+from codec.messages import Decoder, Estimate, Measurement, RunControl, encode
+from nodes.estimator.fleet import FleetEstimator, Row, ShardRing
+from nodes.runtime import StopFlag, write_ready_file
+
+log = logging.getLogger(__name__)
+
+#: a (re)joining shard serves nothing for this long [s]: the rigs' holders see its token first
+JOIN_GRACE_S = 1.0
+#: how often idle rigs are looked for [s]
+EXPIRE_EVERY_S = 1.0
+
+
+def shard_prefix(group: str) -> str:
+    return f"{ROOT}/@shards/{group}"
+
+
+class FleetPeer:
+    """Wires a `FleetEstimator` to a fleet `ZenohTransport` (module docstring)."""
+
+    def __init__(
+        self,
+        transport,
+        fleet: FleetEstimator,
+        *,
+        ring: ShardRing | None = None,
+        group: str = "default",
+    ) -> None:
+        self.t = transport
+        self.fleet = fleet
+        self.ring = ring
+        self.group = group
+        self._lock = threading.Lock()  # the fleet's state
+        self._cond = threading.Condition()
+        self._pending: list[Row] = []
+        self._run_decoder = Decoder(RunControl)
+        self._meas_decoder = Decoder(Measurement)
+        self._est_decoder = Decoder(Estimate)
+        self._model = fleet.model_id
+        self._live: set[int] = set()
+        self._ring_dirty = threading.Event()
+        self._joined_s: float | None = None
+        self._handed: dict[str, tuple[int, float, float]] = {}
+        self.handoffs_sent = 0
+        self.handoffs_received = 0
+
+    # --- shards ------------------------------------------------------------------------------
+    def _in_grace(self) -> bool:
+        return self._joined_s is None or time.monotonic() - self._joined_s < JOIN_GRACE_S
+
+    def owns(self, route: str) -> bool:
+        """Whether this process serves `route` now (always, without shards)."""
+        if self.ring is None:
+            return True
+        if not self.ring.owns(route):
+            return False
+        return not self._in_grace() or route in self._handed
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        tail = key.rsplit("/", 1)[1]
+        if not tail.isdigit():
+            return
+        k = int(tail)
+        with self._lock:
+            (self._live.add if alive else self._live.discard)(k)
+        log.info("shard %d %s", k, "joined" if alive else "left")
+        self._ring_dirty.set()
+
+    def _on_handoff(self, payload: bytes) -> None:
+        obj = msgpack.unpackb(payload, raw=False)
+        if not isinstance(obj, dict) or obj.get("type") != "handoff" or obj.get("v") != 1:
+            raise ValueError("not a handoff message")
+        rigs = obj.get("rigs")
+        if not isinstance(rigs, dict):
+            raise ValueError("bad handoff `rigs`")
+        with self._lock:
+            mine = {}
+            for key, record in rigs.items():
+                if not isinstance(key, str) or not isinstance(record, list) or len(record) != 9:
+                    raise ValueError("bad handoff entry")
+                if self.ring.owns(str(record[8])):
+                    try:
+                        mine[key] = self.fleet.adopt(key, record)
+                    except (TypeError, ValueError) as exc:
+                        raise ValueError(f"bad handoff entry for {key!r}: {exc}") from None
+            self._handed.update(mine)
+            self.handoffs_received += len(mine)
+        if mine:
+            self._ring_dirty.set()
+
+    def _apply_ring(self) -> None:
+        with self._lock:
+            self.ring.set_live(self._live)
+            released = [
+                k
+                for k, r in self.fleet.rigs.items()
+                if r.slot is not None and not self.owns(r.route)
+            ]
+            states = {k: self.fleet.export(k) for k in released}
+            moved = self.fleet.reassign(self._handed)
+            if not self._in_grace():
+                self._handed.clear()
+        handoff = {k: v for k, v in states.items() if v is not None}
+        if handoff:
+            self._handoff_pub.put(
+                msgpack.packb({"v": 1, "type": "handoff", "from": self.ring.me, "rigs": handoff})
+            )
+            self.handoffs_sent += len(handoff)
+        if moved["taken"] or moved["released"]:
+            log.warning(
+                "shard %d: took %d rigs, handed over %d (live shards %s)",
+                self.ring.me,
+                len(moved["taken"]),
+                len(moved["released"]),
+                sorted(self.ring.live),
+            )
+
+    # --- streams -----------------------------------------------------------------------------
+    def _on_run(self, rig: str, payload: bytes) -> None:
+        msg = self._run_decoder.decode(payload)
+        with self._lock:
+            if msg.event == "start":
+                self.fleet.start(rig, rig, rig, msg)
+                return
+            ended = self.fleet.end(rig, msg.run_id)
+        if ended:
+            self.t.release_rig(rig)
+
+    def _on_measurement(self, rig: str, payload: bytes) -> None:
+        m = self._meas_decoder.decode(payload)
+        row = Row(rig, m.seq, m.time_s, m.current_A, m.voltage_V, m.temperature_C)
+        with self._cond:
+            self._pending.append(row)
+            self._cond.notify()
+
+    def _on_estimate(self, rig: str, payload: bytes) -> None:
+        e = self._est_decoder.decode(payload)
+        with self._lock:
+            self.fleet.follow(rig, e.seq, e.time_s, e.soc)
+
+    def _on_batch(self, gateway: str, payload: bytes) -> None:
+        from codec.batch import (
+            MAX_BATCH_BYTES,
+            EstimateBatch,
+            decode_measurement_batch,
+            encode_batch,
+        )
+
+        b = decode_measurement_batch(payload)
+        t0 = time.perf_counter_ns()
+        c = self.fleet.counters
+        with self._lock:
+            gw = self.fleet.gateway(gateway)
+            serve = self.owns(gateway)
+            for st in b.starts:
+                run = RunControl(
+                    seq=0,
+                    event="start",
+                    run_id=st.run_id,
+                    dataset=st.dataset,
+                    samples=st.samples,
+                    sample_period_s=st.sample_period_s,
+                    initial_soc=st.initial_soc,
+                    level=st.level,
+                )
+                if gw.start(int(st.slot), st.rig, run, serve):
+                    c.runs_started += 1
+                else:
+                    c.refused += 1
+            if not serve:
+                c.not_served += len(b.slot)
+                for slot in b.ends:
+                    gw.free(int(slot))
+                return
+            rows, soc = gw.step(
+                b.slot,
+                b.sample,
+                b.time_s,
+                b.current_A,
+                b.voltage_V,
+                b.temperature_C,
+                b.valid,
+                c,
+            )
+            for slot in b.ends:
+                gw.free(int(slot))
+                c.runs_ended += 1
+        compute_us = (time.perf_counter_ns() - t0) / 1000.0
+        reply = EstimateBatch(
+            seq=b.seq,
+            model=self._model,
+            compute_us=compute_us,
+            slot=np.asarray(b.slot)[rows],
+            sample=np.asarray(b.sample)[rows],
+            time_s=np.asarray(b.time_s)[rows],
+            soc=soc,
+            dropped=len(b.slot) - len(rows),
+        )
+        self.t.rig_publisher(gateway, "estimate_batch", max_bytes=MAX_BATCH_BYTES).put(
+            encode_batch(reply)
+        )
+
+    def _on_estimate_batch(self, gateway: str, payload: bytes) -> None:
+        from codec.batch import decode_estimate_batch
+
+        e = decode_estimate_batch(payload)
+        with self._lock:
+            gw = self.fleet.gateways.get(gateway)
+            if gw is not None and not self.owns(gateway):
+                gw.follow(e.slot, e.sample, e.time_s, e.soc)
+
+    def _stepper(self, stop: StopFlag) -> None:
+        """Steps whatever measurements queued up, as one batch, and publishes the answers."""
+        while not stop.is_set():
+            with self._cond:
+                if not self._pending:
+                    self._cond.wait(0.2)
+                rows, self._pending = self._pending, []
+            if not rows:
+                continue
+            t0 = time.perf_counter_ns()
+            with self._lock:
+                answers = self.fleet.step(rows)
+            per_row_us = (time.perf_counter_ns() - t0) / 1000.0 / len(rows)
+            for a in answers:
+                try:
+                    self.t.rig_publisher(a.key, "estimate").put(
+                        encode(
+                            Estimate(
+                                seq=a.seq,
+                                time_s=a.time_s,
+                                soc=a.soc,
+                                model=self._model,
+                                compute_us=per_row_us,
+                            )
+                        )
+                    )
+                except Exception:  # session closing, or a bug: never kill the stepper
+                    log.exception("rig %s: publishing the estimate failed", a.key)
+
+    # --- the loop ----------------------------------------------------------------------------
+    def serve(self, stop: StopFlag, runs: int = 0, ready_file: str | None = None) -> None:
+        from codec.batch import MAX_BATCH_BYTES
+
+        t = self.t
+        if self.ring is not None:
+            prefix = shard_prefix(self.group)
+            self._handoff_pub = t.session.declare_publisher(f"{prefix}/handoff")
+            t.subscribe_rigs("estimate", self._on_estimate, inline=True)
+            t.subscribe_rigs(
+                "estimate_batch", self._on_estimate_batch, inline=False, max_bytes=MAX_BATCH_BYTES
+            )
+            t.subscribe_key(
+                f"{prefix}/handoff", "handoff", self._on_handoff, max_bytes=MAX_BATCH_BYTES
+            )
+            t.watch_tokens(f"{prefix}/*", self._on_token)
+        t.subscribe_rigs("run", self._on_run, inline=True)
+        t.subscribe_rigs("measurement", self._on_measurement, inline=True)
+        t.subscribe_rigs(
+            "measurement_batch", self._on_batch, inline=False, max_bytes=MAX_BATCH_BYTES
+        )
+        worker = threading.Thread(target=self._stepper, args=(stop,), name="fleet-stepper")
+        worker.start()
+        if self.ring is not None:
+            t.declare_token(f"{shard_prefix(self.group)}/{self.ring.me}")
+            self._joined_s = time.monotonic()
+        t.declare_alive("estimator")
+        write_ready_file(ready_file)
+        next_expire = time.monotonic() + EXPIRE_EVERY_S
+        grace_over = self.ring is None
+        try:
+            while not stop.wait(0.05):
+                now = time.monotonic()
+                if not grace_over and not self._in_grace():
+                    grace_over = True
+                    self._ring_dirty.set()
+                if self.ring is not None and self._ring_dirty.is_set():
+                    self._ring_dirty.clear()
+                    self._apply_ring()
+                if now >= next_expire:
+                    next_expire = now + EXPIRE_EVERY_S
+                    with self._lock:
+                        gone = self.fleet.expire()
+                    for key in gone:
+                        if "#" not in key:
+                            t.release_rig(key)
+                    if gone:
+                        log.info("%d idle rigs forgotten", len(gone))
+                if runs and self.fleet.counters.runs_ended >= runs:
+                    break
+        finally:
+            stop.set()
+            with self._cond:
+                self._cond.notify_all()
+            worker.join(5.0)
+
+    def stats(self) -> dict:
+        return {
+            **self.fleet.counters.as_dict(),
+            "rigs": len(self.fleet.rigs),
+            "gateway_rigs": sum(len(g) for g in self.fleet.gateways.values()),
+            "handoffs_sent": self.handoffs_sent,
+            "handoffs_received": self.handoffs_received,
+        }
