@@ -130,7 +130,7 @@ class FleetEstimator:
         """The runs of gateway `name` (created at its first message)."""
         gw = self.gateways.get(name)
         if gw is None:
-            gw = self.gateways[name] = GatewayRuns(name, self._stepper)
+            gw = self.gateways[name] = GatewayRuns(name, self.stepper)
         gw.last_seen_s = self._clock()
         return gw
 
@@ -138,7 +138,7 @@ class FleetEstimator:
         return self._owns(route)
 
     # --- steppers per level ------------------------------------------------------------------
-    def _stepper(self, level: str):
+    def stepper(self, level: str):
         """The stepper of `level`, or None if the model does not run at it."""
         st = self._steppers.get(level)
         if st is None and level not in self._refused_levels:
@@ -157,7 +157,7 @@ class FleetEstimator:
 
     def _serve(self, rig: FleetRig, soc: float) -> bool:
         """Give `rig` a slot started from `soc`; False if its level is refused."""
-        st = self._stepper(rig.level)
+        st = self.stepper(rig.level)
         if st is None:
             return False
         rig.slot = st.add(check_initial_soc(min(max(soc, 0.0), 1.0)))

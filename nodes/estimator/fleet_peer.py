@@ -179,6 +179,11 @@ class FleetPeer:
         with self._lock:
             gw = self.fleet.gateway(gateway)
             serve = self.owns(gateway)
+            if serve and b.starts:  # one allocation for the rigs this message introduces
+                for level in {st.level for st in b.starts}:
+                    stepper = self.fleet.stepper(level)
+                    if stepper is not None:
+                        stepper.reserve(len(stepper) + len(b.starts))
             for st in b.starts:
                 run = RunControl(
                     seq=0,
