@@ -338,6 +338,53 @@ def loop_diagnostics(
     }
 
 
+#: longest sum written out as one expression (a longer chain of additions overflows the
+#: compiler's recursion limit; such networks take the loops)
+_UNROLL_MAX_TERMS = 256
+
+
+def _scalar_forward(model: NarxModel):
+    """``f(z) -> y`` (scaled): the network on one regressor list, in the fixed order of
+    :class:`NarxEstimator`, with Python floats and one ``np.tanh`` call.
+
+    Written out as straight-line code with the weights as literals (``repr`` of a float reads
+    back bit for bit): loops over the weights cost about twice the interpreter work per
+    multiply-add, and this runs once per sample on the single-rig path. Python evaluates
+    ``a + b + c`` as ``(a + b) + c``: the order of the loops.
+    """
+    hidden, n_reg = model.W1.shape
+    w1, b1, w2, b2 = model.W1.tolist(), model.b1.tolist(), model.W2.tolist(), float(model.b2)
+    if max(hidden, n_reg) > _UNROLL_MAX_TERMS:
+
+        def forward(z, tanh=np.tanh):
+            pre = []
+            for row, b in zip(w1, b1, strict=True):
+                acc = 0.0
+                for w, x in zip(row, z, strict=True):
+                    acc += w * x
+                pre.append(acc + b)
+            out = 0.0
+            for h, w in zip(tanh(pre).tolist(), w2, strict=True):
+                out += h * w
+            return out + b2
+
+        return forward
+    pre = [
+        " + ".join(["0.0", *(f"{w1[k][j]!r} * z{j}" for j in range(n_reg)), repr(b1[k])])
+        for k in range(hidden)
+    ]
+    out = " + ".join(["0.0", *(f"h{k} * {w2[k]!r}" for k in range(hidden))])
+    source = (
+        "def forward(z, tanh=tanh):\n"
+        f"    {''.join(f'z{j}, ' for j in range(n_reg))}= z\n"
+        f"    {''.join(f'h{k}, ' for k in range(hidden))}= tanh([{', '.join(pre)}]).tolist()\n"
+        f"    return ({out}) + {b2!r}\n"
+    )
+    namespace = {"tanh": np.tanh}
+    exec(compile(source, f"<narx forward {model.model_id}>", "exec"), namespace)
+    return namespace["forward"]
+
+
 class NarxEstimator:
     """Closed-loop NARX estimator: feeds back its own previous estimates (as a BMS runs it).
 
@@ -345,6 +392,12 @@ class NarxEstimator:
     otherwise unused (the network is trained at one sample period, ``arch.sample_period_s``);
     ``temperature_C`` is used only when it is one of the inputs. All four values must still be
     finite (and ``dt_s`` > 0) for a sample to be accepted, else the previous estimate is held.
+
+    The network is evaluated in a fixed order, the generated C's: ``a_k = 0 + W1[k,0]·z_0 + … +
+    W1[k,r-1]·z_{r-1}`` left to right, then ``+ b1_k``; ``h = tanh(a)`` (numpy's); ``y = 0 +
+    h_0·W2_0 + … + h_{H-1}·W2_{H-1}``, then ``+ b2``. Every operation is one IEEE-rounded
+    multiply or add, so a vectorised runtime doing the same operations elementwise
+    (``nodes.estimator.batch``) gives the same bits, and no BLAS kernel choice can change them.
     """
 
     def __init__(self, model: NarxModel) -> None:
@@ -358,26 +411,34 @@ class NarxEstimator:
         self._b1 = model.b1
         self._W2 = model.W2
         self._b2 = model.b2
+        self._forward = _scalar_forward(model)
         self._xmin = model.x_min.tolist()
         self._gain = (2.0 / (model.x_max - model.x_min)).tolist()
         self._ymin, self._ymax = model.y_min, model.y_max
         self._n_series = len(a.inputs)
-        self._avg = {s: s.endswith(("_avg_A", "_avg_V")) for s in a.inputs}
-        self._in_delays = a.input_delays
-        self._out_delays = a.output_delays
+        self._inputs = a.inputs
         self._in_depth = max(a.input_delays) + 1
         self._out_depth = max(a.output_delays)
-        self._z = np.empty(a.n_regressors)
+        # regressor j <- _xhist[d][s] (series-major, then delay), then _yhist[d - 1]
+        self._z_in = tuple((d, s) for s in range(self._n_series) for d in a.input_delays)
+        self._z_out = tuple(d - 1 for d in a.output_delays)
+        self._zl = [0.0] * a.n_regressors
         self._soc: float | None = None
+
+    @property
+    def _z(self) -> np.ndarray:
+        """The regressors of the last accepted step, shape (n_regressors,)."""
+        return np.array(self._zl)
 
     def reset(self, initial_soc: float) -> None:
         soc = check_initial_soc(initial_soc)
         ys0 = float(scale(soc, self._ymin, self._ymax))
         self._yhist = [ys0] * self._out_depth  # _yhist[k] = y(t-1-k), scaled
         self._xhist: list[list[float]] | None = None  # _xhist[k] = scaled series at t-k
-        self._ma = {
-            s: MovingAverage(self.model.arch.average_window) for s, avg in self._avg.items() if avg
-        }
+        window = self.model.arch.average_window
+        inputs = self._inputs
+        self._ma_i = MovingAverage(window) if "current_avg_A" in inputs else None
+        self._ma_v = MovingAverage(window) if "voltage_avg_V" in inputs else None
         self._soc = soc
 
     def step(self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float) -> float:
@@ -390,34 +451,27 @@ class NarxEstimator:
             current_A *= dt_s / self._period_s
         voltage_V = float(voltage_V)
         raw = []
-        for s in self.model.arch.inputs:
+        for s in self._inputs:
             if s == "current_A":
                 raw.append(current_A)
             elif s == "voltage_V":
                 raw.append(voltage_V)
             elif s == "current_avg_A":
-                raw.append(self._ma[s].push(current_A))
+                raw.append(self._ma_i.push(current_A))
             elif s == "voltage_avg_V":
-                raw.append(self._ma[s].push(voltage_V))
+                raw.append(self._ma_v.push(voltage_V))
             else:
                 raw.append(float(temperature_C))
         xs = [(r - m) * g - 1.0 for r, m, g in zip(raw, self._xmin, self._gain, strict=True)]
         if self._xhist is None:
-            self._xhist = [xs] * self._in_depth
+            self._xhist = xh = [xs] * self._in_depth
         else:
-            self._xhist = [xs] + self._xhist[:-1]
-        z = self._z
-        j = 0
-        xh = self._xhist
-        for s in range(self._n_series):
-            for d in self._in_delays:
-                z[j] = xh[d][s]
-                j += 1
+            self._xhist = xh = [xs] + self._xhist[:-1]
         yh = self._yhist
-        for d in self._out_delays:
-            z[j] = yh[d - 1]
-            j += 1
-        ys = float(np.tanh(self._W1 @ z + self._b1) @ self._W2) + self._b2
+        z = [xh[d][s] for d, s in self._z_in]
+        z += [yh[k] for k in self._z_out]
+        self._zl = z
+        ys = self._forward(z)
         self._yhist = [ys] + yh[:-1]
         self._soc = (ys + 1.0) * ((self._ymax - self._ymin) / 2.0) + self._ymin
         return self._soc
