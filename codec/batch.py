@@ -28,10 +28,12 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from codec.keys import RIG_CHUNK as _RIG
 from codec.keys import validate_rig
 from codec.messages import (
     COMPUTE_RANGE_US,
     CURRENT_RANGE_A,
+    MAX_STR_LEN,
     RUN_LEVELS,
     SAMPLE_PERIOD_RANGE_S,
     SCHEMA_VERSION,
@@ -39,6 +41,7 @@ from codec.messages import (
     SOC_TRUE_RANGE,
     TEMPERATURE_RANGE_C,
     TIME_RANGE_S,
+    UINT64_MAX,
     VOLTAGE_RANGE_V,
     DecodeError,
     RunControl,
@@ -107,6 +110,14 @@ class BatchStart:
         for name, value in _check_start(self, "start").items():
             object.__setattr__(self, name, value)
 
+    @classmethod
+    def _checked(cls, values: dict[str, Any]) -> BatchStart:
+        """An entry from fields `_check_start` already normalised (not checked twice)."""
+        obj = object.__new__(cls)
+        for name, value in values.items():
+            object.__setattr__(obj, name, value)
+        return obj
+
     def run_control(self, seq: int = 0) -> RunControl:
         """The per-rig run start this entry stands for (``seq`` of that per-rig stream)."""
         return RunControl(
@@ -133,8 +144,57 @@ _START_FIELDS = (
 )
 
 
+def _ok_text(v: Any, min_len: int) -> bool:
+    return type(v) is str and min_len <= len(v) <= MAX_STR_LEN and v.isascii() and v.isprintable()
+
+
+_P_LO, _P_HI = SAMPLE_PERIOD_RANGE_S
+_S_LO, _S_HI = SOC_TRUE_RANGE
+
+
+def _fast_start(d: dict) -> dict[str, Any] | None:
+    """The fields of a start entry already in normalised form and range, else None (the full
+    check then converts or names the bad field): a gateway introduces thousands at once."""
+    try:
+        slot, rig, period, soc = d["slot"], d["rig"], d["sample_period_s"], d["initial_soc"]
+        run_id, dataset, samples = d["run_id"], d["dataset"], d["samples"]
+    except KeyError:
+        return None
+    level = d.get("level", "pack")
+    if (
+        type(slot) is int
+        and 0 <= slot <= SLOT_MAX
+        and type(samples) is int
+        and 0 <= samples <= UINT64_MAX
+        and type(period) is float
+        and _P_LO <= period <= _P_HI
+        and type(soc) is float
+        and _S_LO <= soc <= _S_HI
+        and level in RUN_LEVELS
+        and type(rig) is str
+        and _RIG.fullmatch(rig)
+        and _ok_text(run_id, 1)
+        and _ok_text(dataset, 0)
+    ):
+        return {
+            "slot": slot,
+            "rig": rig,
+            "run_id": run_id,
+            "dataset": dataset,
+            "samples": samples,
+            "sample_period_s": period,
+            "initial_soc": soc,
+            "level": level,
+        }
+    return None
+
+
 def _check_start(get, where: str) -> dict[str, Any]:
     """The normalised fields of a start entry (an object with attributes or a dict)."""
+    if isinstance(get, dict):
+        fast = _fast_start(get)
+        if fast is not None:
+            return fast
     values = {}
     for name in _START_FIELDS:
         label = f"{where}.{name}"
@@ -476,7 +536,7 @@ def decode_measurement_batch(data: bytes | bytearray | memoryview) -> Measuremen
     for k, entry in enumerate(starts_raw):
         if type(entry) is not dict:
             raise DecodeError(f"bad `starts[{k}]`: expected a map, got {_show(entry)}")
-        starts.append(BatchStart(**_check_start(entry, f"starts[{k}]")))
+        starts.append(BatchStart._checked(_check_start(entry, f"starts[{k}]")))
     ends = obj.get("ends", [])
     if type(ends) is not list:
         raise DecodeError(f"bad `ends`: expected an array of slots, got {_show(ends)}")

@@ -23,7 +23,7 @@ BATCH_PATHS: dict[str, str] = {
 }
 
 # One key chunk: no '/', no wildcards or Zenoh-reserved characters ('*', '$', '?', '#'), no spaces.
-_CHUNK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}")
+_CHUNK = RIG_CHUNK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}")
 
 
 def validate_rig(rig: str) -> str:

@@ -637,3 +637,24 @@ def test_make_batch_takes_the_specs_of_make_estimator(tmp_path):
         make_batch("kalman")
     with pytest.raises(ValueError, match="level must be one of"):
         make_batch("coulomb", "module")
+
+
+@pytest.mark.parametrize("spec", ["layout2", "coulomb"])
+def test_add_many_is_n_adds(spec):
+    one, many = make_batch(spec), make_batch(spec)
+    for b in (one, many):
+        for soc in (0.1, 0.2, 0.3):
+            b.add(soc)
+        b.free(1)
+    socs = [0.5, 0.6, 0.7, 0.8]
+    got = many.add_many(socs)
+    want = [one.add(s) for s in socs]
+    assert got.tolist() == want == [1, 3, 4, 5]
+    rng = np.random.default_rng(3)
+    slots = np.array([0, 1, 2, 3, 4, 5])
+    for _ in range(600):
+        cols = [rng.normal(0, 30, 6), 50 + rng.normal(0, 1, 6), np.full(6, 25.0), np.full(6, 0.1)]
+        a, b = one.step(slots, *cols), many.step(slots, *cols)
+        assert np.array_equal(a.view(np.uint64), b.view(np.uint64))
+    with pytest.raises(ValueError, match="initial"):
+        many.add_many([0.5, 1.5])

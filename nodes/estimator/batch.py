@@ -147,6 +147,31 @@ class _Slots:
         self._n_used += 1
         return slot
 
+    def add_many(self, initial_soc) -> np.ndarray:
+        """`add` for many slots at once: ``initial_soc`` (n,) -> the new slots (n,) (the
+        lowest free ones first, as n calls of `add`)."""
+        socs = np.asarray(initial_soc, dtype=np.float64).reshape(-1)
+        for soc in socs.tolist():
+            check_initial_soc(soc)
+        n = len(socs)
+        reused = [heapq.heappop(self._free) for _ in range(min(n, len(self._free)))]
+        fresh = n - len(reused)
+        if self._top + fresh > self._capacity:
+            need = self._top + fresh
+            self._resize(max(MIN_CAPACITY, self._capacity + self._capacity // 2, need))
+        slots = np.array(reused + list(range(self._top, self._top + fresh)), dtype=np.intp)
+        self._top += fresh
+        self._reset_states(slots, socs, len(reused))
+        self._last[slots] = socs
+        self._used[slots] = True
+        self._n_used += n
+        return slots
+
+    def _reset_states(self, slots: np.ndarray, socs: np.ndarray, n_reused: int) -> None:
+        """Reset `slots` (the first `n_reused` handed out before; the others never written)."""
+        for slot, soc in zip(slots.tolist(), socs.tolist(), strict=True):
+            self._reset_state(slot, soc)
+
     def _slot(self, slot) -> int:
         try:
             s = operator.index(slot)
@@ -361,6 +386,14 @@ class NarxBatch(_Slots):
         row[:] = 0.0
         row[self._y0 : self._sum0] = float(scale(soc, self._ymin, self._ymax))
         self._ma_buf[slot] = 0.0  # a fresh MovingAverage's ring: zeros, subtracted as replaced
+
+    def _reset_states(self, slots: np.ndarray, socs: np.ndarray, n_reused: int) -> None:
+        self._f[slots] = 0.0
+        # elementwise: the same IEEE operations as `scale` on one float
+        self._f[slots, self._y0 : self._sum0] = scale(socs, self._ymin, self._ymax)[:, None]
+        # a slot never handed out still has the zeros it was allocated with: not written here,
+        # so 10,000 new rigs do not fault in 80 MB of rings at once
+        self._ma_buf[slots[:n_reused]] = 0.0
 
     def step(self, slots, current_A, voltage_V, temperature_C, dt_s) -> np.ndarray:
         s = self._check_slots(slots)

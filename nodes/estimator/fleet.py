@@ -463,22 +463,48 @@ class GatewayRuns:
     def __len__(self) -> int:
         return int(self.active.sum())
 
-    def start(self, slot: int, rig: str, msg: RunControl, serve: bool) -> bool:
-        """(Re)start the run of `slot`; False if refused (level, or slot out of range)."""
-        if not 0 <= slot < MAX_GATEWAY_SLOTS or msg.level not in self._LEVELS:
-            return False
-        self._grow(slot + 1)
-        if self.active[slot] and self.run_id.get(slot) == msg.run_id:
-            return True  # a repeated announcement
-        self.free(slot)
-        self.active[slot] = True
-        self.level[slot] = self._LEVELS.index(msg.level)
-        self.period_s[slot] = msg.sample_period_s
-        self.initial_soc[slot] = msg.initial_soc
-        self.has_last[slot] = False
-        self.run_id[slot] = msg.run_id
-        self.rig_name[slot] = rig
-        return self.serve(slot, msg.initial_soc) if serve else True
+    def start_many(self, starts, serve: bool) -> tuple[int, int]:
+        """`start` for a message's ``starts`` entries (`codec.batch.BatchStart`), their stepper
+        slots allocated at once; returns (started, refused)."""
+        new: dict[int, tuple] = {}
+        refused = 0
+        for st in starts:
+            slot = int(st.slot)
+            if not 0 <= slot < MAX_GATEWAY_SLOTS or st.level not in self._LEVELS:
+                refused += 1
+            elif not (slot < len(self.active) and self.active[slot]
+                      and self.run_id.get(slot) == st.run_id):  # fmt: skip
+                new[slot] = (st.rig, st.run_id, st.level, st.sample_period_s, st.initial_soc)
+        if not new:
+            return 0, refused
+        slots = np.fromiter(new, dtype=np.intp, count=len(new))
+        self._grow(int(slots.max()) + 1)
+        for slot in slots[self.active[slots]].tolist():
+            self.free(slot)
+        fields = list(new.values())
+        levels = np.array([self._LEVELS.index(f[2]) for f in fields], dtype=np.int8)
+        socs = np.array([f[4] for f in fields])
+        self.active[slots] = True
+        self.level[slots] = levels
+        self.period_s[slots] = [f[3] for f in fields]
+        self.initial_soc[slots] = socs
+        self.has_last[slots] = False
+        for slot, f in zip(slots.tolist(), fields, strict=True):
+            self.rig_name[slot], self.run_id[slot] = f[0], f[1]
+        if serve:
+            for code, level in enumerate(self._LEVELS):
+                mine = levels == code
+                if not mine.any():
+                    continue
+                st = self._stepper_of(level)
+                if st is None:  # a level the model does not run at: refused
+                    refused += int(mine.sum())
+                    for slot in slots[mine].tolist():
+                        self.free(slot)
+                    continue
+                self.step_slot[slots[mine]] = st.add_many(np.clip(socs[mine], 0.0, 1.0))
+                self.served[slots[mine]] = True
+        return len(new) - (refused if serve else 0), refused
 
     def serve(self, slot: int, soc: float) -> bool:
         st = self._stepper_of(self._LEVELS[self.level[slot]])

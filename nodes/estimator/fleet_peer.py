@@ -25,6 +25,13 @@ import time
 import msgpack
 import numpy as np
 
+from codec.batch import (
+    MAX_BATCH_BYTES,
+    EstimateBatch,
+    decode_estimate_batch,
+    decode_measurement_batch,
+    encode_batch,
+)
 from codec.keys import ROOT
 from codec.messages import Decoder, Estimate, Measurement, RunControl, encode
 from nodes.estimator.fleet import FleetEstimator, Row, ShardRing
@@ -166,39 +173,15 @@ class FleetPeer:
             self.fleet.follow(rig, e.seq, e.time_s, e.soc)
 
     def _on_batch(self, gateway: str, payload: bytes) -> None:
-        from codec.batch import (
-            MAX_BATCH_BYTES,
-            EstimateBatch,
-            decode_measurement_batch,
-            encode_batch,
-        )
-
         b = decode_measurement_batch(payload)
         t0 = time.perf_counter_ns()
         c = self.fleet.counters
         with self._lock:
             gw = self.fleet.gateway(gateway)
             serve = self.owns(gateway)
-            if serve and b.starts:  # one allocation for the rigs this message introduces
-                for level in {st.level for st in b.starts}:
-                    stepper = self.fleet.stepper(level)
-                    if stepper is not None:
-                        stepper.reserve(len(stepper) + len(b.starts))
-            for st in b.starts:
-                run = RunControl(
-                    seq=0,
-                    event="start",
-                    run_id=st.run_id,
-                    dataset=st.dataset,
-                    samples=st.samples,
-                    sample_period_s=st.sample_period_s,
-                    initial_soc=st.initial_soc,
-                    level=st.level,
-                )
-                if gw.start(int(st.slot), st.rig, run, serve):
-                    c.runs_started += 1
-                else:
-                    c.refused += 1
+            started, refused = gw.start_many(b.starts, serve)
+            c.runs_started += started
+            c.refused += refused
             if not serve:
                 c.not_served += len(b.slot)
                 for slot in b.ends:
@@ -233,8 +216,6 @@ class FleetPeer:
         )
 
     def _on_estimate_batch(self, gateway: str, payload: bytes) -> None:
-        from codec.batch import decode_estimate_batch
-
         e = decode_estimate_batch(payload)
         with self._lock:
             gw = self.fleet.gateways.get(gateway)
@@ -272,8 +253,6 @@ class FleetPeer:
 
     # --- the loop ----------------------------------------------------------------------------
     def serve(self, stop: StopFlag, runs: int = 0, ready_file: str | None = None) -> None:
-        from codec.batch import MAX_BATCH_BYTES
-
         t = self.t
         if self.ring is not None:
             prefix = shard_prefix(self.group)
