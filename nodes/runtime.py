@@ -53,26 +53,6 @@ class StopFlag:
         return self._event.wait(timeout_s)
 
 
-def release_free_memory() -> None:
-    """Give the C heap's free pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
-
-    A peer that runs for hours allocates a run's arrays and its scoring at the end of each run;
-    freed, they stay in the process's heap arenas (its RSS) until trimmed."""
-    global _malloc_trim
-    if _malloc_trim is None:
-        try:
-            import ctypes
-
-            _malloc_trim = ctypes.CDLL("libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _malloc_trim = False
-    if _malloc_trim:
-        _malloc_trim(0)
-
-
-_malloc_trim = None
-
-
 def write_ready_file(path: str | Path | None) -> None:
     """Tell a launcher that this peer's subscriptions and publishers are declared."""
     if path:

@@ -54,7 +54,6 @@ from nodes.runtime import (
     add_low_latency_arg,
     percentiles,
     plant_silent_s,
-    release_free_memory,
     write_ready_file,
 )
 from nodes.transport import Transport, add_transport_args, open_transport
@@ -465,7 +464,6 @@ class Evaluator:
         self.write_summary()
         if self.mf4 and st.recorder is not None:
             self.export_mf4(st.recorder.path)
-        release_free_memory()  # the run's arrays and its scoring: back to the OS
         hil = rows[-1]
         log.info(
             "run %s scored: %s %s mape=%s received=%d lost=%d",
