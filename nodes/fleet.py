@@ -652,6 +652,7 @@ def summarize(
     due = t0 + np.arange(fleet.samples)[None, :] * fleet.period_s + offsets[:, None]
     lag_s = np.where(sent_mask, rec.sent - due, np.nan)
     rigs_complete = int((answered | ~sent_mask).all(axis=1).sum()) if sent else 0
+    settle = min(fleet.samples - 1, max(1, int(round(fleet.rate_hz))))  # ticks in 1 s
     return {
         "rigs": fleet.n,
         "rate_hz": fleet.rate_hz,
@@ -674,6 +675,9 @@ def summarize(
         "dropped_by_estimator": rec.dropped if cfg.batched else None,
         "rigs_all_answered": rigs_complete,
         "latency_ms": _ms(percentiles(latency_s[received])),
+        # the run starts (the rigs' state created) and any backlog they leave are over
+        "latency_ms_after_1s": _ms(percentiles(latency_s[:, settle:][received[:, settle:]])),
+        "latency_ms_first_tick_max": _ms(percentiles(latency_s[:, 0][received[:, 0]]))["max"],
         "send_lag_ms": _ms(percentiles(lag_s[sent_mask])),
         "wall_s": round(wall_s, 3),
         "client_cpu_s": round(client_cpu_s, 3),
@@ -707,7 +711,8 @@ def readable(s: dict) -> str:
             f"unanswered {s['unanswered']}, duplicates {s['duplicates']}, "
             f"unexpected {s['unexpected']}; rigs with every sample answered "
             f"{s['rigs_all_answered']} of {s['rigs']}",
-            f"  latency ms: p50 {f(lat['p50'])}  p99 {f(lat['p99'])}  max {f(lat['max'])}; "
+            f"  latency ms: p50 {f(lat['p50'])}  p99 {f(lat['p99'])}  max {f(lat['max'])} "
+            f"(after the first second: p99 {f(s['latency_ms_after_1s']['p99'])}); "
             f"send lag ms: p99 {f(lag['p99'])} max {f(lag['max'])}",
             f"  client CPU {s['client_cpu_s']:.2f} s over {s['wall_s']:.1f} s "
             f"({s['client_cpu_per_s']:.3f} s/s); models {s['models']}",
@@ -963,6 +968,8 @@ def _row(s: dict) -> dict:
         "unanswered",
         "duplicates",
         "latency_ms",
+        "latency_ms_after_1s",
+        "latency_ms_first_tick_max",
         "send_lag_ms",
         "server_cpu_per_s",
         "server_cpu_per_s_per_rig",
@@ -981,7 +988,8 @@ def bench_line(r: dict) -> str:
     frac = r.get("answered_fraction")
     return (
         f"{r['rigs']} rigs: answered {'-' if frac is None else f'{100 * frac:.3f}'} %, "
-        f"latency ms p50 {lat.get('p50')} p99 {lat.get('p99')} max {lat.get('max')}, "
+        f"latency ms p50 {lat.get('p50')} p99 {lat.get('p99')} max {lat.get('max')} "
+        f"(p99 after 1 s {(r.get('latency_ms_after_1s') or {}).get('p99')}), "
         f"server CPU {r.get('server_cpu_per_s')} s/s "
         f"({'-' if per_rig is None else f'{per_rig * 1e3:.3f}'} ms/s per rig), "
         f"client CPU {r.get('client_cpu_per_s')} s/s"
@@ -1079,11 +1087,15 @@ def bench_fleet(
         }
     if batched_rigs:
         p99 = (batched.get("latency_ms") or {}).get("p99")
+        p99_later = (batched.get("latency_ms_after_1s") or {}).get("p99")
         out["batched"] = {
             **_row(batched),
             "duration_s": batched_duration_s,
             "dropped_by_estimator": batched.get("dropped_by_estimator"),
             "target": {"all_answered": True, "latency_p99_ms": BATCHED_P99_TARGET_MS},
             "met": _all_answered(batched) and p99 is not None and p99 <= BATCHED_P99_TARGET_MS,
+            "met_after_1s": _all_answered(batched)
+            and p99_later is not None
+            and p99_later <= BATCHED_P99_TARGET_MS,
         }
     return out
