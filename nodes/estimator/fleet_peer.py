@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 JOIN_GRACE_S = 1.0
 #: how often idle rigs are looked for [s]
 EXPIRE_EVERY_S = 1.0
+#: queued measurements are stepped as one batch when this many are queued ...
+BATCH_ROWS = 32
+#: ... or when the first queued one has waited this long [s]: one numpy batch step costs
+#: about 0.3 ms however few its rows, so a batch of one would cost that per measurement
+BATCH_WINDOW_S = 0.005
 
 
 def shard_prefix(group: str) -> str:
@@ -67,6 +72,8 @@ class FleetPeer:
         self._lock = threading.Lock()  # the fleet's state
         self._cond = threading.Condition()
         self._pending: list[Row] = []
+        self._first_s = 0.0  # when the first queued measurement arrived (monotonic)
+        self.batch_window_s = BATCH_WINDOW_S
         self._run_decoder = Decoder(RunControl)
         self._meas_decoder = Decoder(Measurement)
         self._est_decoder = Decoder(Estimate)
@@ -165,7 +172,12 @@ class FleetPeer:
         row = Row(rig, m.seq, m.time_s, m.current_A, m.voltage_V, m.temperature_C)
         with self._cond:
             self._pending.append(row)
-            self._cond.notify()
+            n = len(self._pending)
+            if n == 1:
+                self._first_s = time.monotonic()
+                self._cond.notify()  # starts the stepper's window
+            elif n == BATCH_ROWS:
+                self._cond.notify()
 
     def _on_estimate(self, rig: str, payload: bytes) -> None:
         e = self._est_decoder.decode(payload)
@@ -223,33 +235,36 @@ class FleetPeer:
                 gw.follow(e.slot, e.sample, e.time_s, e.soc)
 
     def _stepper(self, stop: StopFlag) -> None:
-        """Steps whatever measurements queued up, as one batch, and publishes the answers."""
+        """Steps what queued up within the window (or BATCH_ROWS of it) as one batch, and
+        publishes one estimate per measurement, in order."""
         while not stop.is_set():
             with self._cond:
                 if not self._pending:
                     self._cond.wait(0.2)
+                if self._pending:  # gather what arrives within the window
+                    deadline = self._first_s + self.batch_window_s
+                    while len(self._pending) < BATCH_ROWS and not stop.is_set():
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cond.wait(left)
                 rows, self._pending = self._pending, []
-            if not rows:
-                continue
-            t0 = time.perf_counter_ns()
-            with self._lock:
-                answers = self.fleet.step(rows)
-            per_row_us = (time.perf_counter_ns() - t0) / 1000.0 / len(rows)
-            for a in answers:
-                try:
-                    self.t.rig_publisher(a.key, "estimate").put(
-                        encode(
-                            Estimate(
-                                seq=a.seq,
-                                time_s=a.time_s,
-                                soc=a.soc,
-                                model=self._model,
-                                compute_us=per_row_us,
-                            )
-                        )
-                    )
-                except Exception:  # session closing, or a bug: never kill the stepper
-                    log.exception("rig %s: publishing the estimate failed", a.key)
+            if rows:
+                self._step(rows)
+
+    def _step(self, rows: list[Row]) -> None:
+        t0 = time.perf_counter_ns()
+        with self._lock:
+            answers = self.fleet.step(rows)
+        per_row_us = (time.perf_counter_ns() - t0) / 1000.0 / len(rows)
+        model = self._model
+        for a in answers:
+            try:
+                self.t.rig_publisher(a.key, "estimate").put(
+                    encode(Estimate(a.seq, a.time_s, a.soc, model, per_row_us))
+                )
+            except Exception:  # session closing, or a bug: never kill the stepper
+                log.exception("rig %s: publishing the estimate failed", a.key)
 
     # --- the loop ----------------------------------------------------------------------------
     def serve(self, stop: StopFlag, runs: int = 0, ready_file: str | None = None) -> None:

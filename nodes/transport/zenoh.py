@@ -358,10 +358,11 @@ class ZenohTransport:
             )
 
     def rig_publisher(
-        self, rig: str, kind: str, *, max_bytes: int = MAX_PAYLOAD_BYTES
+        self, rig: str, kind: str, *, max_bytes: int = MAX_PAYLOAD_BYTES, express: bool = True
     ) -> ZenohPublisher:
-        """The (cached) publisher of stream `kind` on one rig (or gateway); lossless, express.
-        `release_rig` undeclares a rig's publishers."""
+        """The (cached, first call's options win) publisher of stream `kind` on one rig (or
+        gateway); lossless. `express`: as `publisher`'s. `release_rig` undeclares a rig's
+        publishers."""
         cache_key = (rig, kind)
         pub = self._rig_publishers.get(cache_key)
         if pub is not None:
@@ -372,7 +373,7 @@ class ZenohTransport:
             zpub = self.session.declare_publisher(
                 f"{ROOT}/{validate_rig(rig)}/{path}",
                 congestion_control=zenoh.CongestionControl.BLOCK,
-                express=True,
+                express=express,
             )
             pub = self._rig_publishers[cache_key] = ZenohPublisher(
                 kind, zpub, self._counters[kind], max_bytes
