@@ -54,7 +54,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from codec.keys import ROOT, key, liveliness_key, validate_rig
+from codec.keys import ROOT, batch_key, key, liveliness_key, validate_rig
 from codec.messages import Measurement, RunControl, encode, wire_layout
 from nodes.argtypes import int_at_least, positive_float
 from nodes.errors import UserError
@@ -199,24 +199,23 @@ class Fleet:
             for i in range(self.n)
         )
 
-    def batch_payload(self, k: int, starts: tuple = ()) -> bytes:
+    def batch_payload(self, k: int) -> bytes:
         """The ``measurement_batch`` of tick k (docs/fleet.md): every rig's sample k, slot i =
-        rig i, message seq k; `starts` in it (give them to tick 0), every rig's end in the
-        last tick's."""
+        rig i, message seq k + 1 (0 is the introduction's); every rig's end in the last
+        tick's."""
         from codec.batch import MeasurementBatch, encode_batch
 
         n = self.n
         cur, vol, tem = self.tick(k)
         return encode_batch(
             MeasurementBatch(
-                seq=k,
+                seq=k + 1,
                 slot=np.arange(n, dtype="<u4"),
                 sample=np.full(n, k, "<u8"),
                 time_s=np.full(n, (k + 1) * self.period_s),
                 current_A=cur,
                 voltage_V=vol,
                 temperature_C=tem,
-                starts=starts,
                 ends=tuple(range(n)) if k == self.samples - 1 else (),
             )
         )
@@ -288,11 +287,6 @@ def measurement_packer() -> Callable[[int, float, float, float, float], bytes]:
     return pack
 
 
-def batch_key(gateway: str, direction: str) -> str:
-    """``soc-hil/G/gateway/batch`` (direction "gateway") or ``soc-hil/G/estimator/batch``."""
-    return f"{ROOT}/{validate_rig(gateway)}/{direction}/batch"
-
-
 # --- the client ------------------------------------------------------------------------------
 
 
@@ -328,6 +322,8 @@ class _Record:
         self.unexpected = 0  # estimates of an unknown rig or sample, or not estimates
         self.dropped = 0  # batched: rows the estimator reports as not answered
         self.skipped = 0  # samples not sent: the client was more than the deadline behind
+        self.introduced = threading.Event()  # batched: the starts message was answered
+        self.introduce_s: float | None = None  # batched: its round trip [s]
         self.models: dict[str, int] = {}
         self.lock = threading.Lock()
 
@@ -463,21 +459,29 @@ def run_fleet(
                 except ValueError:  # DecodeError: not an estimate batch
                     rec.unexpected += 1
                     return
+                if msg.seq == 0:  # the answer to the starts (no rows)
+                    rec.introduced.set()
+                    return
                 rec.dropped += msg.dropped
                 rec.unexpected += msg.n_invalid
                 rec.rows(msg.slot[msg.valid], msg.sample[msg.valid], now, msg.model)
 
             entities.append(
                 session.declare_subscriber(
-                    batch_key(gw, "estimator"), zenoh.handlers.Callback(on_batch, indirect=False)
+                    batch_key(gw, "estimate_batch"),
+                    zenoh.handlers.Callback(on_batch, indirect=False),
                 )
             )
             pub = session.declare_publisher(
-                batch_key(gw, "gateway"), congestion_control=zenoh.CongestionControl.BLOCK
+                batch_key(gw, "measurement_batch"), congestion_control=zenoh.CongestionControl.BLOCK
             )
             entities.append(pub)
             _wait_ready(
-                session, liveliness_key(gw, "estimator"), pub, cfg.wait_s, batch_key(gw, "gateway")
+                session,
+                liveliness_key(gw, "estimator"),
+                pub,
+                cfg.wait_s,
+                batch_key(gw, "measurement_batch"),
             )
         else:
             head = len(ROOT) + 1
@@ -605,10 +609,29 @@ def _send_per_rig(
 
 
 def _send_batched(fleet: Fleet, pub, rec: _Record, stop: StopFlag, show, late_s: float) -> float:
-    """One measurement_batch per tick (starts in the first, ends in the last); returns t0.
-    A tick due more than `late_s` ago is skipped (never the first or the last)."""
+    """The rigs introduced (message 0: every rig's start, no rows; its answer awaited, as a
+    gateway brings its packs up before their data), then one measurement_batch per tick (ends
+    in the last); returns t0. A tick due more than `late_s` ago is skipped (never the first or
+    the last)."""
+    from codec.batch import MeasurementBatch, encode_batch
+
     n, period = fleet.n, fleet.period_s
-    starts = fleet.batch_starts()
+    empty_f, empty_u = np.zeros(0), np.zeros(0, "<u8")
+    intro = MeasurementBatch(
+        seq=0,
+        slot=np.zeros(0, "<u4"),
+        sample=empty_u,
+        time_s=empty_f,
+        current_A=empty_f,
+        voltage_V=empty_f,
+        temperature_C=empty_f,
+        starts=fleet.batch_starts(),
+    )
+    t_intro = time.perf_counter()
+    pub.put(encode_batch(intro))
+    if not rec.introduced.wait(60.0):
+        raise UserError(f"the estimator did not answer the start of {n} rigs within 60 s")
+    rec.introduce_s = time.perf_counter() - t_intro
     t0 = time.perf_counter() + period
     for k in range(fleet.samples):
         if stop.is_set():
@@ -616,7 +639,7 @@ def _send_batched(fleet: Fleet, pub, rec: _Record, stop: StopFlag, show, late_s:
         if 0 < k < fleet.samples - 1 and time.perf_counter() - (t0 + k * period) > late_s:
             rec.skipped += n
             continue
-        payload = fleet.batch_payload(k, starts if k == 0 else ())
+        payload = fleet.batch_payload(k)
         delay = t0 + k * period - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
@@ -666,6 +689,7 @@ def summarize(
         "scheduled": sent + rec.skipped,
         "sent": sent,
         "skipped": rec.skipped,
+        "introduce_s": None if rec.introduce_s is None else round(rec.introduce_s, 4),
         "answered": n_answered,
         "answered_fraction": n_answered / (sent + rec.skipped) if sent else None,
         "late": int(received.sum()) - n_answered,

@@ -141,23 +141,18 @@ def test_the_measurement_bytes_are_the_codecs_canonical_ones():
     assert Decoder(Measurement).decode(raw) == msg
 
 
-@pytest.mark.skipif(importlib.util.find_spec("codec.batch") is None, reason="no codec.batch")
-def test_the_batches_carry_every_rig_with_the_starts_first_and_the_ends_last():
+def test_the_batches_carry_every_rig_and_the_ends_last():
     from codec.batch import decode_measurement_batch
 
     f = plan_fleet(4, seed=5, duration_s=0.3, traces=1)  # 3 ticks
-    first, middle, last = (
-        decode_measurement_batch(f.batch_payload(k, f.batch_starts() if k == 0 else ()))
-        for k in range(3)
-    )
-    assert [st.rig for st in first.starts] == f.names and [st.slot for st in first.starts] == [
-        0, 1, 2, 3
-    ]  # fmt: skip
-    assert first.starts[1].run_control() == f.start(1)
-    assert not middle.starts and not middle.ends and not last.starts
-    assert last.ends == (0, 1, 2, 3) and not first.ends
+    starts = f.batch_starts()  # the introduction's (message 0)
+    assert [st.rig for st in starts] == f.names and [st.slot for st in starts] == [0, 1, 2, 3]
+    assert starts[1].run_control() == f.start(1)
+    first, middle, last = (decode_measurement_batch(f.batch_payload(k)) for k in range(3))
+    assert not first.starts and not middle.starts and not last.starts
+    assert last.ends == (0, 1, 2, 3) and not first.ends and not middle.ends
     for k, m in enumerate((first, middle, last)):
-        assert m.seq == k and list(m.slot) == [0, 1, 2, 3] and list(m.sample) == [k] * 4
+        assert m.seq == k + 1 and list(m.slot) == [0, 1, 2, 3] and list(m.sample) == [k] * 4
         assert np.array_equal(m.current_A, f.tick(k)[0]) and m.n_invalid == 0
         assert np.allclose(m.time_s, (k + 1) * 0.1)
 

@@ -391,9 +391,9 @@ class NarxBatch(_Slots):
         self._f[slots] = 0.0
         # elementwise: the same IEEE operations as `scale` on one float
         self._f[slots, self._y0 : self._sum0] = scale(socs, self._ymin, self._ymax)[:, None]
-        # a slot never handed out still has the zeros it was allocated with: not written here,
-        # so 10,000 new rigs do not fault in 80 MB of rings at once
-        self._ma_buf[slots[:n_reused]] = 0.0
+        # written even where still zero from the allocation: the pages of new rigs' rings are
+        # faulted in here, when the rigs start, not by their first sample
+        self._ma_buf[slots] = 0.0
 
     def step(self, slots, current_A, voltage_V, temperature_C, dt_s) -> np.ndarray:
         s = self._check_slots(slots)
