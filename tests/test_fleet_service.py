@@ -286,6 +286,45 @@ def test_one_estimator_serves_every_matching_rig_once_exactly_as_alone(tmp_path)
     assert "estimator done" in out, out
 
 
+def test_a_fleet_estimator_shrugs_off_bad_payloads(tmp_path):
+    """Garbage on the per-rig, batch and handoff keys is counted and skipped; the rigs after it
+    are answered as usual."""
+    port = free_tcp_ports(["est"])["est"]
+    ep = f"tcp/127.0.0.1:{port}"
+    prefix = f"bad{uuid.uuid4().hex[:6]}"
+    ready = str(tmp_path / "est.ready")
+    est = _estimator(
+        ["--rig", f"{prefix}-*", "--shard", "1/1", "--shard-group", prefix, "--listen", ep], ready
+    )
+    client = None
+    try:
+        _ready(ready, est)
+        client = FleetClient([ep], prefix, 3)
+        s = client.session
+        time.sleep(1.5)  # past the join grace
+        junk = [b"", b"\xc1", b"\x93\x01\x02", b"\x80" * 64, b"\xff" * 2000]
+        for payload in junk:
+            s.put(f"soc-hil/{prefix}-000/plant/measurement", payload)
+            s.put(f"soc-hil/{prefix}-000/plant/run", payload)
+            s.put(f"soc-hil/{prefix}-gw/gateway/batch", payload)
+            s.put(f"soc-hil/@shards/{prefix}/handoff", payload)
+        client.start()
+        for _ in range(20):
+            client.send_tick()
+            time.sleep(0.02)
+        assert wait_until(lambda: client.answered(19) == 3, 10)
+    finally:
+        if client:
+            client.close()
+        out = _stop(est)
+    transport = json.loads(out.split(" transport ", 1)[1].splitlines()[0])
+    assert transport["measurement"]["rejected"] == len(junk) - 1  # the 2,000 bytes: oversized
+    assert transport["measurement"]["oversized"] == 1
+    assert transport["measurement_batch"]["rejected"] == len(junk)
+    assert transport["handoff"]["rejected"] == len(junk)
+    assert transport["run"]["rejected"] + transport["run"]["oversized"] == len(junk)
+
+
 def _shard(k: int, prefix: str, ep_listen: str, connect: list[str], ready: str):
     args = ["--rig", f"{prefix}-*", "--shard", f"{k}/2", "--shard-group", prefix, "--listen"]
     args += [ep_listen, *sum((["--connect", c] for c in connect), [])]
@@ -448,3 +487,25 @@ def test_two_shards_on_two_hosts_behind_a_router(tmp_path):
         for log in logs
     ]
     assert sum(answered) == 50 * 30 and min(answered) > 0, answered
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["plant", "--cycle", "udds", "--rig", "*"], "bad --rig '*': a rig pattern is served"),
+        (["evaluator", "--rig", "x*"], "bad --rig 'x*': a rig pattern is served only by"),
+        (["estimator", "--rig", "f-*", "--transport", "udp"], "served over --transport zenoh"),
+        (["estimator", "--rig", "f-*", "--state-dir", "s"], "--state-dir is for one rig"),
+        (["estimator", "--shard", "3/2"], "bad --shard '3/2': expected K/N"),
+        (["estimator", "--rig", "a/b*"], "bad rig pattern 'a/b*'"),
+        (["estimator", "--rig", "f-*", "--idle-timeout-s", "0"], "--idle-timeout-s"),
+    ],
+)
+def test_fleet_arguments_are_checked_with_one_line(argv, message, capsys, tmp_path):
+    from nodes.cli import main
+
+    assert main([*argv, *(["--out", str(tmp_path)] if argv[0] == "evaluator" else [])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    assert message in err.splitlines()[-1]  # one line (after argparse's usage, for its own)
