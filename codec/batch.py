@@ -49,6 +49,7 @@ from codec.messages import (
     _show,
     _string,
     _uint64,
+    unpack_map,
 )
 
 __all__ = [
@@ -466,22 +467,7 @@ def _unpack(data: Any, tag: str) -> dict:
         raise DecodeError(f"expected bytes, got {type(data).__name__}") from None
     if size > MAX_BATCH_BYTES:
         raise DecodeError(f"payload of {size} bytes exceeds {MAX_BATCH_BYTES}")
-    try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ...)
-        detail = f"{type(exc).__name__}: {exc}".rstrip(": ")
-        raise DecodeError(f"malformed msgpack ({detail})") from None
-    if type(obj) is not dict:
-        raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
-    if "v" not in obj:
-        raise DecodeError("missing field `v` (schema version)")
-    version = obj["v"]
-    if type(version) is not int or version != SCHEMA_VERSION:
-        raise DecodeError(
-            f"unsupported schema version `v`={_show(version)} (supported: {SCHEMA_VERSION})"
-        )
-    if "type" not in obj:
-        raise DecodeError("missing field `type`")
+    obj = unpack_map(data)
     if obj["type"] != tag or type(obj["type"]) is not str:
         raise DecodeError(f"bad `type`: expected {tag!r}, got {_show(obj['type'])}")
     return obj

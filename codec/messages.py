@@ -429,6 +429,28 @@ def encode(msg: Message) -> bytes:
     return data
 
 
+def unpack_map(data: bytes | bytearray | memoryview) -> dict:
+    """A payload as the msgpack map of a message of this schema version, with a ``type`` key
+    (the rules every message shares, per-rig and batch); DecodeError otherwise."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ...)
+        detail = f"{type(exc).__name__}: {exc}".rstrip(": ")
+        raise DecodeError(f"malformed msgpack ({detail})") from None
+    if type(obj) is not dict:
+        raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
+    if "v" not in obj:
+        raise DecodeError("missing field `v` (schema version)")
+    version = obj["v"]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise DecodeError(
+            f"unsupported schema version `v`={_show(version)} (supported: {SCHEMA_VERSION})"
+        )
+    if "type" not in obj:
+        raise DecodeError("missing field `type`")
+    return obj
+
+
 class Decoder:
     """Decodes and validates payloads of one stream. Build once per stream, reuse per message.
 
@@ -463,22 +485,7 @@ class Decoder:
             msg = decode_fast(data)
             if msg is not None:
                 return msg
-        try:
-            obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
-        except Exception as exc:  # msgpack raises several types (ExtraData, FormatError, ...)
-            detail = f"{type(exc).__name__}: {exc}".rstrip(": ")
-            raise DecodeError(f"malformed msgpack ({detail})") from None
-        if type(obj) is not dict:
-            raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
-        if "v" not in obj:
-            raise DecodeError("missing field `v` (schema version)")
-        version = obj["v"]
-        if type(version) is not int or version != SCHEMA_VERSION:
-            raise DecodeError(
-                f"unsupported schema version `v`={_show(version)} (supported: {SCHEMA_VERSION})"
-            )
-        if "type" not in obj:
-            raise DecodeError("missing field `type`")
+        obj = unpack_map(data)
         tag = obj["type"]
         cls = self._accepted.get(tag) if type(tag) is str else None
         if cls is None:
