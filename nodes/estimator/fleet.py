@@ -134,9 +134,6 @@ class FleetEstimator:
         gw.last_seen_s = self._clock()
         return gw
 
-    def owns(self, route: str) -> bool:
-        return self._owns(route)
-
     # --- steppers per level ------------------------------------------------------------------
     def stepper(self, level: str):
         """The stepper of `level`, or None if the model does not run at it."""
@@ -299,13 +296,6 @@ class FleetEstimator:
         if rig.last_seq is None or seq > rig.last_seq:
             rig.last_seq, rig.last_time_s, rig.last_soc = seq, time_s, soc
 
-    def state_of(self, key: str) -> tuple[int, float, float] | None:
-        """(seq, time_s, soc) of the rig's last estimate, if any."""
-        rig = self.rigs.get(key)
-        if rig is None or rig.last_seq is None:
-            return None
-        return rig.last_seq, rig.last_time_s, rig.last_soc
-
     def export(self, key: str) -> list | None:
         """A rig's run and last estimate, for a handoff to another shard (see `adopt`)."""
         r = self.rigs.get(key)
@@ -329,16 +319,13 @@ class FleetEstimator:
         seq, time_s, soc, run_id, level, period_s, soc0, name, route = record
         seq, time_s, soc = int(seq), float(time_s), float(soc)
         if key not in self.rigs:
-            msg = RunControl(
-                0, "start", str(run_id), "handoff", 0, float(period_s), float(soc0), str(level)
-            )
             rig = self.rigs[key] = FleetRig(
                 name=str(name),
                 route=str(route),
-                run_id=msg.run_id,
-                level=msg.level,
-                sample_period_s=msg.sample_period_s,
-                initial_soc=msg.initial_soc,
+                run_id=str(run_id),
+                level=str(level),
+                sample_period_s=float(period_s),
+                initial_soc=float(soc0),
                 last_seen_s=self._clock(),
             )
             rig.last_seq, rig.last_time_s, rig.last_soc = seq, time_s, soc
