@@ -121,22 +121,31 @@ def _string(min_len: int, choices: tuple[str, ...] | None = None):
     return check
 
 
+#: each field's rule: float fields by range, string fields by (minimum length, choices); the
+#: full checks (`_CHECKS`) and the generated hot paths (`_fast_rule`) are built from these
+_FLOAT_RANGES = {
+    "time_s": TIME_RANGE_S,
+    "current_A": CURRENT_RANGE_A,
+    "current_true_A": CURRENT_RANGE_A,
+    "voltage_V": VOLTAGE_RANGE_V,
+    "temperature_C": TEMPERATURE_RANGE_C,
+    "compute_us": COMPUTE_RANGE_US,
+    "sample_period_s": SAMPLE_PERIOD_RANGE_S,
+    "initial_soc": SOC_TRUE_RANGE,
+}
+_STR_RULES = {
+    "model": (1, None),
+    "run_id": (1, None),
+    "dataset": (0, None),
+    "event": (1, RUN_EVENTS),
+    "level": (1, RUN_LEVELS),
+}
+
 _CHECKS = {
     "seq": _uint64,
     "samples": _uint64,
-    "time_s": _number(*TIME_RANGE_S),
-    "current_A": _number(*CURRENT_RANGE_A),
-    "current_true_A": _number(*CURRENT_RANGE_A),
-    "voltage_V": _number(*VOLTAGE_RANGE_V),
-    "temperature_C": _number(*TEMPERATURE_RANGE_C),
-    "compute_us": _number(*COMPUTE_RANGE_US),
-    "sample_period_s": _number(*SAMPLE_PERIOD_RANGE_S),
-    "initial_soc": _number(*SOC_TRUE_RANGE),
-    "model": _string(1),
-    "run_id": _string(1),
-    "dataset": _string(0),
-    "event": _string(1, RUN_EVENTS),
-    "level": _string(1, RUN_LEVELS),
+    **{name: _number(*bounds) for name, bounds in _FLOAT_RANGES.items()},
+    **{name: _string(*rule) for name, rule in _STR_RULES.items()},
 }
 
 
@@ -249,26 +258,6 @@ def _fixstr(text: str) -> bytes:
     if len(raw) > 31:  # field names and type tags are static: caught at import
         raise ValueError(f"{text!r} is too long for a msgpack fixstr")
     return bytes([0xA0 | len(raw)]) + raw
-
-
-#: ranges and choices of the fast checks (the same rules as `_CHECKS`)
-_FLOAT_RANGES = {
-    "time_s": TIME_RANGE_S,
-    "current_A": CURRENT_RANGE_A,
-    "current_true_A": CURRENT_RANGE_A,
-    "voltage_V": VOLTAGE_RANGE_V,
-    "temperature_C": TEMPERATURE_RANGE_C,
-    "compute_us": COMPUTE_RANGE_US,
-    "sample_period_s": SAMPLE_PERIOD_RANGE_S,
-    "initial_soc": SOC_TRUE_RANGE,
-}
-_STR_RULES = {
-    "model": (1, None),
-    "run_id": (1, None),
-    "dataset": (0, None),
-    "event": (1, RUN_EVENTS),
-    "level": (1, RUN_LEVELS),
-}
 
 
 def _fast_rule(name: str, cls: type) -> tuple[str, Any, Any, Any]:
