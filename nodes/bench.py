@@ -9,7 +9,8 @@ lockstep by <= 10 %.
 
 ``soc-hil bench soak --minutes M`` runs the three peers in real time (plant --pace realtime,
 10 Hz, live over a drive cycle, runs back to back) for M minutes and prints one JSON line every
---interval-s seconds with each peer's RSS [MB] and open file descriptors, then a summary line.
+--interval-s seconds with each peer's RSS [MB] and open file descriptors (a peer's child
+processes included: the evaluator records each run in one), then a summary line.
 Target: no peer's RSS grows by more than 5 MB after its first minute. Ctrl-C/SIGTERM ends it
 early, with the summary.
 
@@ -643,9 +644,28 @@ SOAK_MIN_RUN_SAMPLES = 20
 SOAK_END_GRACE_S = 15.0
 
 
-def proc_usage(pid: int) -> dict | None:
-    """RSS [MB = MiB, VmRSS of /proc/PID/status] and open file descriptors of `pid`, or None
-    when the process is gone (or a zombie)."""
+def _descendants(pid: int) -> list[int]:
+    """The pids of every live descendant of `pid` (from each process's parent in /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = Path(entry.path, "stat").read_text()
+        except OSError:
+            continue
+        # the name in parentheses may hold spaces: the fields after its last ')' are fixed
+        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        out.extend(kids)
+        todo.extend(kids)
+    return out
+
+
+def _one_usage(pid: int) -> tuple[float, int] | None:
     try:
         status = Path(f"/proc/{pid}/status").read_text()
         fds = len(os.listdir(f"/proc/{pid}/fd"))
@@ -653,13 +673,29 @@ def proc_usage(pid: int) -> dict | None:
         return None
     for line in status.splitlines():
         if line.startswith("VmRSS:"):
-            return {"rss_mb": round(int(line.split()[1]) / 1024, 3), "fds": fds}
-    return None
+            return int(line.split()[1]) / 1024, fds
+    return None  # a zombie
+
+
+def proc_usage(pid: int) -> dict | None:
+    """RSS [MB = MiB, VmRSS of /proc/PID/status] and open file descriptors of `pid` with all
+    its descendants (the evaluator records each run in a child process), the process's own
+    RSS (``rss_self_mb``) and the number of processes; None when `pid` is gone (or a zombie)."""
+    own = _one_usage(pid)
+    if own is None:
+        return None
+    rss, fds, n = own[0], own[1], 1
+    for kid in _descendants(pid):
+        usage = _one_usage(kid)
+        if usage is not None:
+            rss, fds, n = rss + usage[0], fds + usage[1], n + 1
+    return {"rss_mb": round(rss, 3), "fds": fds, "rss_self_mb": round(own[0], 3), "processes": n}
 
 
 @dataclass
 class PeerTrace:
-    """The reports of one peer process: its age [s], RSS [MB] and open fds at each."""
+    """The reports of one peer process: its age [s], RSS [MB] and open fds at each, with its
+    child processes (and its own RSS alone)."""
 
     role: str
     pid: int
@@ -667,6 +703,8 @@ class PeerTrace:
     age_s: list[float] = field(default_factory=list)
     rss_mb: list[float] = field(default_factory=list)
     fds: list[int] = field(default_factory=list)
+    rss_self_mb: list[float] = field(default_factory=list)
+    processes: list[int] = field(default_factory=list)
 
     def add(self, now_s: float) -> dict | None:
         """Read the process now; its report (None when it is gone)."""
@@ -677,6 +715,8 @@ class PeerTrace:
         self.age_s.append(age)
         self.rss_mb.append(usage["rss_mb"])
         self.fds.append(usage["fds"])
+        self.rss_self_mb.append(usage["rss_self_mb"])
+        self.processes.append(usage["processes"])
         return {"pid": self.pid, "age_s": age, **usage}
 
     def summary(self, warmup_s: float = SOAK_WARMUP_S) -> dict:
@@ -702,6 +742,12 @@ class PeerTrace:
             "fd_1min": None if b is None else fds[b],
             "fd_last": fds[-1],
             "fd_max": max(fds),
+            # the process alone, without its children
+            "rss_self_1min_mb": None if b is None else self.rss_self_mb[b],
+            "self_peak_growth_mb": None
+            if b is None
+            else round(max(self.rss_self_mb[b:]) - self.rss_self_mb[b], 3),
+            "processes_max": max(self.processes),
         }
         if b is not None and len(rss) - b >= 3 and self.age_s[-1] > self.age_s[b]:
             slope = np.polyfit(np.asarray(self.age_s[b:]), np.asarray(rss[b:]), 1)[0]
@@ -940,7 +986,8 @@ def soak(args: argparse.Namespace, stop: StopFlag, out=sys.stdout) -> dict:
                 "target": {
                     "growth_mb": SOAK_GROWTH_TARGET_MB,
                     "after_s": SOAK_WARMUP_S,
-                    "rule": "peak RSS after a peer's first minute - RSS at its first minute",
+                    "rule": "peak RSS after a peer's first minute - RSS at its first minute "
+                    "(the peer with its child processes)",
                 },
                 "verdict": verdict,
                 "peers": peers,

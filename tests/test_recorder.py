@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +16,10 @@ from rerun.chunk import RrdReader
 
 from nodes.evaluator.recorder import (
     SERIES,
+    RecorderProcess,
     RunRecorder,
     TrailingMean,
+    read_columns,
     read_properties,
     read_series,
     rrd_path,
@@ -340,3 +343,74 @@ def test_a_growing_file_holds_the_live_blueprint_and_a_closed_one_the_finished(t
     rec.close()
     assert len(RrdReader(path).blueprints()) == 2
     assert verify_rrd(path)[0]
+
+
+@pytest.mark.timeout(120)
+def test_a_recording_in_its_own_process_is_the_same_file(tmp_path: Path) -> None:
+    d = _run(n=900, seed=8)
+    cuts = [1, 40, 41, 700]
+    same = tmp_path / "in_process.rrd"
+    with RunRecorder(same, layout="layout2", dataset="test_a", footer_at_close=True) as rec:
+        _log_in_batches(rec, d, cuts, with_sim=False)
+        rec.log_sim(seq=d["seq"], time_s=d["time_s"], soc_sim=d["soc_sim"])
+    child = tmp_path / "child.rrd"
+    with RecorderProcess(child, layout="layout2", dataset="test_a", footer_at_close=True) as rp:
+        pid = rp.pid
+        _log_in_batches(rp, d, cuts, with_sim=False)
+        rp.log_sim(seq=d["seq"], time_s=d["time_s"], soc_sim=d["soc_sim"])
+        with pytest.raises(ValueError, match="`voltage_V`"):  # raised here, not in the child
+            rp.log_batch(seq=[0, 1], time_s=[0, 1], soc_ref=[1, 1], current_A=[1, 1],
+                         voltage_V=[1], temperature_C=[1, 1])  # fmt: skip
+    assert rp.closed and rp.samples_logged == 900 and pid != os.getpid()
+    assert not Path(f"/proc/{pid}").exists()  # the process has ended
+    rp.close()  # idempotent
+    passed, output = verify_rrd(child)
+    assert passed, output
+    a, b = read_columns(same), read_columns(child)
+    assert set(a) == set(b) == set(SERIES)
+    for entity in a:
+        for x, y in zip(a[entity], b[entity], strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=entity)
+    assert read_properties(child)["layout"] == "layout2"
+
+
+_PARENT_KILLED = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    import numpy as np
+    from nodes.evaluator.recorder import RecorderProcess
+
+    rec = RecorderProcess(Path(sys.argv[1]), layout="layout1", dataset="test_a",
+                          footer_at_close=True)
+    seq = np.arange(700)
+    x = np.linspace(0.5, 0.6, 700)
+    rec.log_batch(seq=seq, time_s=seq * 0.1, soc_ref=x, current_A=x, voltage_V=x,
+                  temperature_C=x)
+    print(rec.pid, flush=True)
+    time.sleep(600)
+    """
+)
+
+
+@pytest.mark.timeout(120)
+def test_a_killed_evaluator_leaves_its_recording_process_to_finish_the_file(tmp_path):
+    path = tmp_path / "orphan.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _PARENT_KILLED, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        child = int(proc.stdout.readline())
+        proc.kill()  # kill -9: the parent closes nothing
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 60
+        while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)  # the orphan sees its pipe close and finalises the file
+        assert not Path(f"/proc/{child}").exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    passed, output = verify_rrd(path)
+    assert passed, output  # footer written: the samples held back (< min_rows) are in it
+    np.testing.assert_array_equal(read_series(path)["soc/reference"][1], np.linspace(0.5, 0.6, 700))

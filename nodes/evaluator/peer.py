@@ -414,10 +414,12 @@ class Evaluator:
 
     def _recorder(self, st: RunState):
         if st.recorder is None and self.record and st.model_id:
-            from nodes.evaluator.recorder import RunRecorder, rrd_path
+            from nodes.evaluator.recorder import RecorderProcess, rrd_path
 
             layout = self.resolver.name(st.model_id)
-            st.recorder = RunRecorder(
+            # each recording in a process of its own: what rerun keeps per closed recording
+            # would otherwise add up, run after run, in a long-lived evaluator
+            st.recorder = RecorderProcess(
                 rrd_path(self.out_dir, layout, st.dataset),
                 layout=layout,
                 dataset=st.dataset,

@@ -15,6 +15,7 @@ run calls :meth:`RunRecorder.log_batch` every fraction of a second and a viewer 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import logging
 import os
 import subprocess
@@ -235,7 +236,7 @@ class _SeqBuffer:
         return self.values[seq]
 
 
-_OPEN: weakref.WeakSet[RunRecorder] = weakref.WeakSet()
+_OPEN: weakref.WeakSet[RunRecorder | RecorderProcess] = weakref.WeakSet()
 
 
 def close_all() -> None:
@@ -253,6 +254,43 @@ def _register_exit_hook() -> None:
 
 # A normal interpreter exit (sys.exit from a signal handler included) still writes footers.
 _register_exit_hook()
+
+
+def batch_arrays(*, seq, **arrays) -> dict[str, np.ndarray] | None:
+    """The arrays of one :meth:`RunRecorder.log_batch` call as float64 copies of shape (n,)
+    (``seq`` int64), the ``None`` ones left out; None for an empty batch. ValueError naming
+    an array whose length differs from ``seq``'s, or on ``seq`` that is not increasing."""
+    seq = np.array(seq, dtype=np.int64).reshape(-1)
+    n = seq.size
+    a: dict[str, np.ndarray] = {"seq": seq}
+    for name, value in arrays.items():
+        if name not in _REQUIRED and name not in _OPTIONAL:
+            raise TypeError(f"log_batch() got an unexpected keyword argument {name!r}")
+        if value is None:
+            continue
+        # A copy: the batch may be held back while the caller reuses its buffers.
+        arr = np.array(value, dtype=np.float64).reshape(-1)
+        if arr.size != n:
+            raise ValueError(f"bad `{name}`: {arr.size} values for {n} seq numbers")
+        a[name] = arr
+    if n == 0:
+        return None
+    _check_seq(seq)
+    return a
+
+
+def sim_arrays(*, seq, time_s, soc_sim) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arrays of one :meth:`RunRecorder.log_sim` call: (seq int64, time_s, soc_sim), each
+    of shape (n,); ValueError when their lengths differ or ``seq`` is out of 0..MAX_SEQ."""
+    seq = np.asarray(seq, dtype=np.int64).reshape(-1)
+    t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+    sim = np.asarray(soc_sim, dtype=np.float64).reshape(-1)
+    if not (seq.size == t.size == sim.size):
+        raise ValueError(
+            f"bad `log_sim` arrays: seq {seq.size}, time_s {t.size}, soc_sim {sim.size} values"
+        )
+    _check_seq(seq)
+    return seq, t, sim
 
 
 class RunRecorder:
@@ -448,30 +486,23 @@ class RunRecorder:
         ``max_delay_s`` passed since the last send (each send costs ~0.3 ms per series and
         ~1 kB of file per series, whatever its length).
         """
-        seq = np.array(seq, dtype=np.int64).reshape(-1)
-        n = seq.size
-        arrays = {
-            "time_s": time_s,
-            "soc_ref": soc_ref,
-            "current_A": current_A,
-            "voltage_V": voltage_V,
-            "temperature_C": temperature_C,
-            "soc_hil": soc_hil,
-            "latency_ms": latency_ms,
-            "soc_sim": soc_sim,
-        }
-        a: dict[str, np.ndarray] = {"seq": seq}
-        for name, value in arrays.items():
-            if value is None:
-                continue
-            # A copy: the batch may be held back while the caller reuses its buffers.
-            arr = np.array(value, dtype=np.float64).reshape(-1)
-            if arr.size != n:
-                raise ValueError(f"bad `{name}`: {arr.size} values for {n} seq numbers")
-            a[name] = arr
-        if n == 0:
-            return
-        _check_seq(seq)
+        a = batch_arrays(
+            seq=seq,
+            time_s=time_s,
+            soc_ref=soc_ref,
+            current_A=current_A,
+            voltage_V=voltage_V,
+            temperature_C=temperature_C,
+            soc_hil=soc_hil,
+            latency_ms=latency_ms,
+            soc_sim=soc_sim,
+        )
+        if a is not None:
+            self.put_batch(a)
+
+    def put_batch(self, a: dict[str, np.ndarray]) -> None:
+        """Log a batch already checked by :func:`batch_arrays`."""
+        n = a["seq"].size
         with self._lock:
             if self._closed:
                 log.debug("recorder %s closed: batch of %s samples dropped", self.path, n)
@@ -535,14 +566,10 @@ class RunRecorder:
 
     def log_sim(self, *, seq, time_s, soc_sim) -> None:
         """Log the offline (simulation) SOC, shape (n,); may come all at once, before or after."""
-        seq = np.asarray(seq, dtype=np.int64).reshape(-1)
-        t = np.asarray(time_s, dtype=np.float64).reshape(-1)
-        sim = np.asarray(soc_sim, dtype=np.float64).reshape(-1)
-        if not (seq.size == t.size == sim.size):
-            raise ValueError(
-                f"bad `log_sim` arrays: seq {seq.size}, time_s {t.size}, soc_sim {sim.size} values"
-            )
-        _check_seq(seq)
+        self.put_sim(*sim_arrays(seq=seq, time_s=time_s, soc_sim=soc_sim))
+
+    def put_sim(self, seq: np.ndarray, t: np.ndarray, sim: np.ndarray) -> None:
+        """Log simulation arrays already checked by :func:`sim_arrays`."""
         with self._lock:
             if self._closed:
                 log.debug("recorder %s closed: %s sim samples dropped", self.path, seq.size)
@@ -594,6 +621,150 @@ class RunRecorder:
                 )
             if compact and not compact_rrd(self.path) and self._footer_at_close:
                 log.warning("recording %s stays without its footer (readable)", self.path)
+            log.info("recording written: %s", self.path)
+
+
+#: how long closing a recording in its own process may take (compaction included) [s]
+CHILD_CLOSE_TIMEOUT_S = 400.0
+
+
+def _serve_recording(conn, kwargs: dict, log_level: int) -> None:
+    """The body of a :class:`RecorderProcess`: a :class:`RunRecorder` fed by `conn`.
+
+    Commands are ``("batch", arrays)``, ``("sim", (seq, t, sim))`` and ``("close", compact)``;
+    the last is answered with the samples logged. The parent's end closing (the evaluator
+    killed) closes the recording too. Signals to the process group are the parent's to handle:
+    it closes this recording in order.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    logging.basicConfig(
+        level=log_level, format="%(asctime)s %(name)s[recording] %(levelname)s %(message)s"
+    )
+    rec = RunRecorder(**kwargs)
+    compact = None
+    reply = False
+    try:
+        while True:
+            try:
+                cmd, arg = conn.recv()
+            except (EOFError, OSError):
+                log.warning("recording %s: the evaluator went away; closing it", rec.path)
+                break
+            if cmd == "close":
+                compact, reply = arg, True
+                break
+            try:
+                if cmd == "batch":
+                    rec.put_batch(arg)
+                elif cmd == "sim":
+                    rec.put_sim(*arg)
+            except Exception:  # a bug: logged, and the recording goes on
+                log.exception("recording %s: %s command failed", rec.path, cmd)
+    finally:
+        rec.close(compact=compact)
+        if reply:
+            with contextlib.suppress(OSError):
+                conn.send(rec.samples_logged)
+
+
+class RecorderProcess:
+    """A :class:`RunRecorder` in a process of its own, with the same ``log_batch``,
+    ``log_sim`` and ``close`` (same arguments; a bad batch raises here, in the caller).
+
+    What rerun keeps in native memory per recording (a few MB that closing does not return)
+    goes back to the operating system when the process ends, so an evaluator that records run
+    after run for days stays flat. ``close`` waits until the file is final (compacted,
+    verified). Calls do not wait for the recording; a recording process that died is logged
+    once and its later samples dropped, and the evaluator goes on scoring. If the evaluator is
+    killed, the recording process sees its pipe close and finalises the file itself.
+    """
+
+    def __init__(self, path: Path, **kwargs) -> None:
+        import multiprocessing
+
+        self.path = Path(path)
+        self.samples_logged: int | None = None
+        self._closed = False
+        self._broken = False
+        # spawn, never fork: the evaluator runs Zenoh's threads, and rerun its own
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve_recording,
+            args=(child, {"path": self.path, **kwargs}, logging.getLogger().getEffectiveLevel()),
+            name=f"recording {self.path.name}",
+        )
+        self._proc.start()
+        child.close()
+        _OPEN.add(self)
+        _register_exit_hook()
+
+    def __enter__(self) -> RecorderProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def _send(self, msg: tuple) -> None:
+        if self._closed or self._broken:
+            return
+        try:
+            self._conn.send(msg)
+        except OSError as exc:
+            self._broken = True
+            log.error(
+                "recording %s: its process is gone (%s, exit code %s): later samples are not "
+                "recorded",
+                self.path,
+                exc,
+                self._proc.exitcode,
+            )
+
+    def log_batch(self, **arrays) -> None:
+        """As :meth:`RunRecorder.log_batch`."""
+        a = batch_arrays(**arrays)
+        if a is not None:
+            self._send(("batch", a))
+
+    def log_sim(self, *, seq, time_s, soc_sim) -> None:
+        """As :meth:`RunRecorder.log_sim`."""
+        self._send(("sim", sim_arrays(seq=seq, time_s=time_s, soc_sim=soc_sim)))
+
+    def close(self, *, compact: bool | None = None, timeout_s: float = CHILD_CLOSE_TIMEOUT_S):
+        """Finalise the file (as :meth:`RunRecorder.close`) and end the process. Idempotent."""
+        if self._closed:
+            return
+        self._send(("close", compact))
+        self._closed = True
+        _OPEN.discard(self)
+        try:
+            if not self._broken and self._conn.poll(timeout_s):
+                self.samples_logged = self._conn.recv()
+        except (EOFError, OSError):
+            pass
+        finally:
+            self._conn.close()
+        self._proc.join(10.0)
+        if self._proc.exitcode is None:
+            log.error("recording %s: its process did not end: killing it", self.path)
+            self._proc.kill()
+            self._proc.join(10.0)
+        elif self._proc.exitcode != 0 or self.samples_logged is None:
+            log.error(
+                "recording %s: its process failed (exit code %s)", self.path, self._proc.exitcode
+            )
+        else:
             log.info("recording written: %s", self.path)
 
 
