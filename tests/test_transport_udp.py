@@ -177,7 +177,8 @@ def test_cli_defaults_and_overrides():
     args = parse_transport_args(["--transport", "udp", "--udp-port-base", "30000"])
     listen, peers = udp_config_from_args(args, "estimator")
     assert listen == {"measurement": Addr("127.0.0.1", 30000), "run": Addr("127.0.0.1", 30001)}
-    assert peers["estimate"] == [Addr("127.0.0.1", 30011), Addr("127.0.0.1", 30020)]
+    # the closed loop's receiver first: its round trip does not wait for the evaluator's copy
+    assert peers["estimate"] == [Addr("127.0.0.1", 30020), Addr("127.0.0.1", 30011)]
     assert peers["measurement"] == [Addr("127.0.0.1", 0)]
     args = parse_transport_args(
         [

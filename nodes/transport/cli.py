@@ -27,15 +27,17 @@ LOOPBACK = "127.0.0.1"
 
 #: (listening role, stream) -> port offset from --udp-port-base. Each listener of a stream has
 #: its own socket: `run` and `measurement` go to the estimator and the evaluator, `estimate` to
-#: the evaluator and the plant (for lockstep pacing).
+#: the plant (for lockstep pacing) and the evaluator. A publisher sends to its listeners in
+#: this order: the closed loop's receiver (estimator, plant) first, so its round trip does not
+#: wait for the evaluator's copy.
 UDP_PORT_OFFSETS: dict[tuple[str, str], int] = {
     ("estimator", "measurement"): 0,
     ("estimator", "run"): 1,
+    ("plant", "estimate"): 20,
     ("evaluator", "reference"): 10,
     ("evaluator", "estimate"): 11,
     ("evaluator", "run"): 12,
     ("evaluator", "measurement"): 13,
-    ("plant", "estimate"): 20,
 }
 #: stream -> publishing role
 UDP_PUBLISHER_ROLE = {
