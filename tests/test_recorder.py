@@ -414,3 +414,22 @@ def test_a_killed_evaluator_leaves_its_recording_process_to_finish_the_file(tmp_
     passed, output = verify_rrd(path)
     assert passed, output  # footer written: the samples held back (< min_rows) are in it
     np.testing.assert_array_equal(read_series(path)["soc/reference"][1], np.linspace(0.5, 0.6, 700))
+
+
+@pytest.mark.timeout(120)
+def test_a_held_recording_process_exports_the_finished_file_then_ends(tmp_path: Path) -> None:
+    d = _run(n=600, seed=9)
+    path = tmp_path / "held.rrd"
+    rp = RecorderProcess(path, layout="layout2", dataset="test_a")
+    _log_in_batches(rp, d, [100], with_sim=True)
+    with pytest.raises(RuntimeError, match="still open"):
+        rp.export("csv", info={}, rows=[])
+    rp.close(hold=True)
+    assert rp.samples_logged == 600 and verify_rrd(path)[0]
+    assert Path(f"/proc/{rp.pid}").exists()  # held for the export
+    with pytest.raises(RuntimeError, match="bad format 'xls'"):  # the child's error, named
+        rp.export("xls", info={}, rows=[])
+    deadline = time.monotonic() + 20
+    while Path(f"/proc/{rp.pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{rp.pid}").exists()  # the export ended it

@@ -460,12 +460,12 @@ class Evaluator:
                 st.recorder.log_sim(
                     seq=np.flatnonzero(ok), time_s=st["time_s"][ok], soc_sim=sim[ok]
                 )
-            st.recorder.close()
+            st.recorder.close(hold=self.mf4)
         self.runs.extend(rows)
         self.runs_done += 1
         self.write_summary()
         if self.mf4 and st.recorder is not None:
-            self.export_mf4(st.recorder.path)
+            self.export_mf4(st.recorder)
         hil = rows[-1]
         log.info(
             "run %s scored: %s %s mape=%s received=%d lost=%d",
@@ -480,16 +480,15 @@ class Evaluator:
     def write_summary(self) -> Path:
         return write_summary(self.out_dir, self.runs, self.info)
 
-    def export_mf4(self, rrd: Path) -> None:
-        """Write the closed recording ``rrd`` as MDF4 beside it (a failure is logged: the
-        recording and the summary are already complete, and other runs still finish)."""
-        from nodes.evaluator.export import export_recording
-
+    def export_mf4(self, recorder) -> None:
+        """Write the closed recording as MDF4 beside it, in its recording process (a failure
+        is logged: the recording and the summary are already complete, and other runs still
+        finish)."""
         try:
-            for path in export_recording(rrd, "mf4", info=self.info, rows=self.runs):
+            for path in recorder.export("mf4", info=self.info, rows=self.runs):
                 log.info("MDF4 written: %s", path)
-        except Exception:
-            log.exception("no MDF4 of %s", rrd)
+        except RuntimeError as exc:
+            log.error("no MDF4 of %s: %s", recorder.path, exc)
 
     def poll(self, stopping: bool = False) -> None:
         now = time.monotonic()

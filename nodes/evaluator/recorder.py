@@ -632,7 +632,9 @@ def _serve_recording(conn, kwargs: dict, log_level: int) -> None:
     """The body of a :class:`RecorderProcess`: a :class:`RunRecorder` fed by `conn`.
 
     Commands are ``("batch", arrays)``, ``("sim", (seq, t, sim))`` and ``("close", compact)``;
-    the last is answered with the samples logged. The parent's end closing (the evaluator
+    the last is answered with the samples logged once the file is final. Then, on the
+    finished file, ``("export", (fmt, info, rows))`` (answered ``("ok", paths)`` or
+    ``("error", message)``) until ``("exit", None)``. The parent's end closing (the evaluator
     killed) closes the recording too. Signals to the process group are the parent's to handle:
     it closes this recording in order.
     """
@@ -645,16 +647,17 @@ def _serve_recording(conn, kwargs: dict, log_level: int) -> None:
     )
     rec = RunRecorder(**kwargs)
     compact = None
-    reply = False
+    parent = True
     try:
         while True:
             try:
                 cmd, arg = conn.recv()
             except (EOFError, OSError):
                 log.warning("recording %s: the evaluator went away; closing it", rec.path)
+                parent = False
                 break
             if cmd == "close":
-                compact, reply = arg, True
+                compact = arg
                 break
             try:
                 if cmd == "batch":
@@ -665,9 +668,24 @@ def _serve_recording(conn, kwargs: dict, log_level: int) -> None:
                 log.exception("recording %s: %s command failed", rec.path, cmd)
     finally:
         rec.close(compact=compact)
-        if reply:
-            with contextlib.suppress(OSError):
-                conn.send(rec.samples_logged)
+    if not parent:
+        return
+    with contextlib.suppress(EOFError, OSError):  # the evaluator gone: nothing more to do
+        conn.send(rec.samples_logged)
+        while True:
+            cmd, arg = conn.recv()
+            if cmd != "export":
+                return
+            from nodes.evaluator.export import export_recording
+
+            fmt, info, rows = arg
+            try:
+                paths = export_recording(rec.path, fmt, info=info, rows=rows)
+            except Exception as exc:  # logged where it happened; the evaluator goes on
+                log.exception("no %s of %s", fmt, rec.path)
+                conn.send(("error", f"{type(exc).__name__}: {exc}"))
+            else:
+                conn.send(("ok", [str(x) for x in paths]))
 
 
 class RecorderProcess:
@@ -677,9 +695,11 @@ class RecorderProcess:
     What rerun keeps in native memory per recording (a few MB that closing does not return)
     goes back to the operating system when the process ends, so an evaluator that records run
     after run for days stays flat. ``close`` waits until the file is final (compacted,
-    verified). Calls do not wait for the recording; a recording process that died is logged
-    once and its later samples dropped, and the evaluator goes on scoring. If the evaluator is
-    killed, the recording process sees its pipe close and finalises the file itself.
+    verified); ``close(hold=True)`` keeps the process for :meth:`export` of the finished file,
+    so that reading it back does not load rerun into the caller either. Calls do not wait for
+    the recording; a recording process that died is logged once and its later samples
+    dropped, and the evaluator goes on scoring. If the evaluator is killed, the recording
+    process sees its pipe close and finalises the file itself.
     """
 
     def __init__(self, path: Path, **kwargs) -> None:
@@ -689,6 +709,7 @@ class RecorderProcess:
         self.samples_logged: int | None = None
         self._closed = False
         self._broken = False
+        self._ended = False
         # spawn, never fork: the evaluator runs Zenoh's threads, and rerun its own
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
@@ -716,11 +737,12 @@ class RecorderProcess:
     def pid(self) -> int | None:
         return self._proc.pid
 
-    def _send(self, msg: tuple) -> None:
-        if self._closed or self._broken:
-            return
+    def _send(self, msg: tuple) -> bool:
+        if self._broken or self._ended:
+            return False
         try:
             self._conn.send(msg)
+            return True
         except OSError as exc:
             self._broken = True
             log.error(
@@ -730,42 +752,80 @@ class RecorderProcess:
                 exc,
                 self._proc.exitcode,
             )
+            return False
+
+    def _reply(self, timeout_s: float):
+        try:
+            if not self._broken and self._conn.poll(timeout_s):
+                return self._conn.recv()
+        except (EOFError, OSError):
+            self._broken = True
+        return None
 
     def log_batch(self, **arrays) -> None:
         """As :meth:`RunRecorder.log_batch`."""
         a = batch_arrays(**arrays)
-        if a is not None:
+        if a is not None and not self._closed:
             self._send(("batch", a))
 
     def log_sim(self, *, seq, time_s, soc_sim) -> None:
         """As :meth:`RunRecorder.log_sim`."""
-        self._send(("sim", sim_arrays(seq=seq, time_s=time_s, soc_sim=soc_sim)))
+        arrays = sim_arrays(seq=seq, time_s=time_s, soc_sim=soc_sim)
+        if not self._closed:
+            self._send(("sim", arrays))
 
-    def close(self, *, compact: bool | None = None, timeout_s: float = CHILD_CLOSE_TIMEOUT_S):
-        """Finalise the file (as :meth:`RunRecorder.close`) and end the process. Idempotent."""
+    def close(
+        self,
+        *,
+        compact: bool | None = None,
+        hold: bool = False,
+        timeout_s: float = CHILD_CLOSE_TIMEOUT_S,
+    ) -> None:
+        """Finalise the file (as :meth:`RunRecorder.close`) and end the process, or with
+        ``hold`` keep it for :meth:`export`. Idempotent."""
         if self._closed:
             return
-        self._send(("close", compact))
         self._closed = True
         _OPEN.discard(self)
-        try:
-            if not self._broken and self._conn.poll(timeout_s):
-                self.samples_logged = self._conn.recv()
-        except (EOFError, OSError):
-            pass
-        finally:
-            self._conn.close()
-        self._proc.join(10.0)
-        if self._proc.exitcode is None:
-            log.error("recording %s: its process did not end: killing it", self.path)
-            self._proc.kill()
-            self._proc.join(10.0)
-        elif self._proc.exitcode != 0 or self.samples_logged is None:
+        if self._send(("close", compact)):
+            self.samples_logged = self._reply(timeout_s)
+        if self.samples_logged is None:
             log.error(
                 "recording %s: its process failed (exit code %s)", self.path, self._proc.exitcode
             )
         else:
             log.info("recording written: %s", self.path)
+        if not hold or self.samples_logged is None:
+            self._end()
+
+    def export(self, fmt: str, *, info: dict, rows: list, timeout_s: float = CHILD_CLOSE_TIMEOUT_S):
+        """After ``close(hold=True)``: ``nodes.evaluator.export.export_recording`` of the
+        finished file, run in the recording process; the paths written. RuntimeError with the
+        reason when it failed. Ends the process."""
+        if not self._closed:
+            raise RuntimeError(f"recording {self.path} is still open: close(hold=True) first")
+        try:
+            answer = self._reply(timeout_s) if self._send(("export", (fmt, info, rows))) else None
+        finally:
+            self._end()
+        if answer is None:
+            raise RuntimeError(f"the recording process of {self.path} is gone")
+        status, value = answer
+        if status != "ok":
+            raise RuntimeError(value)
+        return [Path(x) for x in value]
+
+    def _end(self) -> None:
+        if self._ended:
+            return
+        self._send(("exit", None))
+        self._ended = True
+        self._conn.close()
+        self._proc.join(10.0)
+        if self._proc.exitcode is None:
+            log.error("recording %s: its process did not end: killing it", self.path)
+            self._proc.kill()
+            self._proc.join(10.0)
 
 
 def compact_rrd(path: Path, *, timeout_s: float = 300.0) -> bool:
