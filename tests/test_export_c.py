@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import platform
 import random
 import signal
@@ -33,6 +32,7 @@ from nodes.dataset import load_csv, sample_dt_s
 from nodes.estimator import make_estimator, run_offline
 from nodes.estimator.export_c import build, build_estimator, find_cc, write_sources
 from nodes.estimator.narx import NarxEstimator
+from nodes.launcher import Peer
 from nodes.transport import free_udp_port_base
 
 pytestmark = [
@@ -470,41 +470,29 @@ def test_lockstep_hil_over_udp_with_the_c_estimator(programs, dataset_dir, tmp_p
     base = free_udp_port_base()
     out = tmp_path / "run"
     udp = ["--transport", "udp", "--udp-port-base", str(base)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    ready = tmp_path / "evaluator.ready"
-    evaluator = subprocess.Popen(
-        [sys.executable, "-m", "nodes.cli", "evaluator", "--out", str(out), "--runs", "1",
-         "--model", "layout2", "--ready-file", str(ready), *udp],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-    )  # fmt: skip
-    est_ready = tmp_path / "estimator.ready"
-    estimator = subprocess.Popen(
-        [str(programs["layout2"]), "--udp-port-base", str(base), "--runs", "1",
-         "--ready-file", str(est_ready)],
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    logs = tmp_path / "logs"
+    evaluator = Peer(
+        "evaluator", ["--out", str(out), "--runs", "1", "--model", "layout2", *udp], log_dir=logs
+    )
+    estimator = Peer(
+        "estimator",
+        ["--udp-port-base", str(base), "--runs", "1"],
+        log_dir=logs,
+        program=[str(programs["layout2"])],
+    )
     try:
-        deadline = time.monotonic() + 60
-        while not (ready.exists() and est_ready.exists()):
-            assert evaluator.poll() is None and estimator.poll() is None
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        plant = subprocess.run(
-            [sys.executable, "-m", "nodes.cli", "plant", "--data", str(dataset_dir / "test_a.csv"),
-             "--pace", "lockstep", "--limit", "2000", "--no-progress",
-             "--stats-json", str(tmp_path / "plant.json"), *udp],
-            capture_output=True, text=True, timeout=120, env=env,
-        )  # fmt: skip
-        assert plant.returncode == 0, plant.stderr[-2000:]
-        evaluator.wait(timeout=60)
-        estimator.wait(timeout=10)
-        assert evaluator.returncode == 0, evaluator.stderr.read()[-2000:]
-        assert estimator.returncode == 0
+        evaluator.wait_ready()
+        estimator.wait_ready()
+        plant_args = ["--data", str(dataset_dir / "test_a.csv"), "--pace", "lockstep",
+                      "--limit", "2000", "--no-progress",
+                      "--stats-json", str(tmp_path / "plant.json"), *udp]  # fmt: skip
+        plant = Peer("plant", plant_args, log_dir=logs)
+        assert plant.wait(120) == 0, plant.tail()
+        assert evaluator.wait(60) == 0, evaluator.tail()
+        assert estimator.wait(10) == 0, estimator.tail()
     finally:
-        for p in (evaluator, estimator):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        for peer in (evaluator, estimator):
+            peer.stop()
     rows = json.loads((out / "summary.json").read_text())["runs"]
     sim = next(r for r in rows if r["mode"] == "sim")
     hil = next(r for r in rows if r["mode"] == "hil")
