@@ -85,6 +85,17 @@ unsigned long soc_est_const_bytes(void);
 """
 
 
+def _header_top(what: str, model_id: str, level: str, kind: str) -> str:
+    return _HEADER_TOP.format(
+        what=what,
+        model_id=model_id,
+        model_id_c=_c_string(model_id),
+        level=level,
+        level_c=_c_string(level),
+        kind_c=_c_string(kind),
+    )
+
+
 def _narx(est: NarxEstimator) -> tuple[str, str]:
     m = est.model
     a = m.arch
@@ -96,13 +107,11 @@ def _narx(est: NarxEstimator) -> tuple[str, str]:
     gain = (2.0 / (m.x_max - m.x_min)).tolist()  # exactly the runtime's constants
     weighted = a.current_input == "dt-weighted"
 
-    header = _HEADER_TOP.format(
-        what=f"NARX layout {a.layout} ({', '.join(a.inputs)}; {a.hidden} neurons)",
-        model_id=m.model_id,
-        model_id_c=_c_string(m.model_id),
-        level=m.level,
-        level_c=_c_string(m.level),
-        kind_c='"narx"',
+    header = _header_top(
+        f"NARX layout {a.layout} ({', '.join(a.inputs)}; {a.hidden} neurons)",
+        m.model_id,
+        m.level,
+        "narx",
     )
     header += f"""
 #define SOC_EST_N_SERIES {n_series}
@@ -324,13 +333,8 @@ static double ma_push(soc_est_ma *m, double x)
 
 
 def _coulomb(est: CoulombEstimator) -> tuple[str, str]:
-    header = _HEADER_TOP.format(
-        what=f"coulomb counting ({est.capacity_Ah:g} Ah)",
-        model_id=est.model_id,
-        model_id_c=_c_string(est.model_id),
-        level=est.level,
-        level_c=_c_string(est.level),
-        kind_c='"coulomb"',
+    header = _header_top(
+        f"coulomb counting ({est.capacity_Ah:g} Ah)", est.model_id, est.level, "coulomb"
     )
     header += """
 typedef struct {
