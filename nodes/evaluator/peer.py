@@ -92,6 +92,10 @@ class ModelResolver:
         """(spec, level) of ``model_id``, None when unknown."""
         return self._by_id.get(model_id)
 
+    def items(self) -> list[tuple[str, tuple[str, str]]]:
+        """Every known (model id, (spec, level))."""
+        return list(self._by_id.items())
+
     def name(self, model_id: str) -> str:
         return self._names.get(model_id, model_id.split(":", 1)[0])
 
@@ -378,6 +382,33 @@ def score_run(
     return rows, sim
 
 
+#: samples of the synthetic run each model is scored on when an evaluator starts
+WARM_UP_SAMPLES = 100
+
+
+def warm_up(resolver: ModelResolver) -> None:
+    """Score a short synthetic run with every model of `resolver`, results discarded.
+
+    What the first scoring loads (modules, caches, the allocator's first high-water mark; about
+    6 MB, measured) is then loaded at start-up, not at the end of the first run, and a model
+    whose offline simulation fails, fails here, before any run.
+    """
+    n = WARM_UP_SAMPLES
+    for model_id, (_spec, level) in resolver.items():
+        st = RunState("warm-up", "warm-up", n, 0.1, 0.6, 0.0, model_id=model_id, level=level)
+        cells = 1 if level == "cell" else 14
+        st["time_s"][:] = np.arange(n) * 0.1
+        st["current_A"][:] = np.linspace(-10.0, 10.0, n)
+        st["voltage_V"][:] = 3.7 * cells
+        st["temperature_C"][:] = 25.0
+        st["ref_soc"][:] = 0.6
+        st["est_soc"][:] = 0.6
+        st["ref_arrival_s"][:] = st["time_s"]
+        st["est_arrival_s"][:] = st["time_s"] + 1e-3
+        st["compute_us"][:] = 1.0
+        score_run(st, resolver, "warm-up")
+
+
 class Evaluator:
     """The evaluator's main loop: records live, scores finished runs, writes summary.json."""
 
@@ -600,6 +631,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model: {exc}") from None
+    warm_up(resolver)
     if args.mf4:
         from nodes.evaluator.export import check_format
 
