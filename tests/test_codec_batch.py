@@ -5,14 +5,16 @@
   docs/fleet.md describes decodes, and an encoded one reads back with them;
 - every structural fault raises DecodeError naming its field; bad row values are masked, not
   rejected; size limits; the decoder raises nothing but DecodeError (hypothesis, derandomized);
-- 10,000 rows decode and encode in well under a millisecond (a loose bound here).
+- the work per message does not grow with its rows (calls counted; the time is in
+  bench/bench_codec_batch.py).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
-import time
+import sys
 
 import msgpack
 import numpy as np
@@ -549,22 +551,39 @@ def test_any_field_value_decodes_or_raises_decode_error(key, value):
 # --- cost --------------------------------------------------------------------------------------
 
 
-def test_ten_thousand_rows_encode_and_decode_in_well_under_a_millisecond():
-    n = 10_000
-    m = measurement_batch(n, starts=(START,), ends=(1,))
-    e = estimate_batch(n)
-    data, data_e = encode_batch(m), encode_batch(e)
-    calls = {
-        "encode": lambda: encode_batch(m),
-        "decode": lambda: decode_measurement_batch(data),
-        "encode_est": lambda: encode_batch(e),
-        "decode_est": lambda: decode_estimate_batch(data_e),
-    }
-    best = dict.fromkeys(calls, 1.0)
-    for _ in range(30):
-        for name, f in calls.items():
-            t0 = time.perf_counter()
-            f()
-            best[name] = min(best[name], time.perf_counter() - t0)
-    # ~0.1-0.3 ms each on an idle 2-core VM; a per-row Python loop would take ≥ 5 ms
-    assert max(best.values()) < 3e-3, best
+def _python_calls(f) -> int:
+    """How many function calls (Python functions and builtins) `f()` makes."""
+    calls = 0
+
+    def count(frame, event, arg):
+        nonlocal calls
+        if event in ("call", "c_call"):
+            calls += 1
+
+    sys.setprofile(count)
+    try:
+        f()
+    finally:
+        sys.setprofile(None)
+    return calls
+
+
+def test_the_work_per_message_does_not_grow_with_its_rows():
+    """Columns are converted as whole arrays: a message of 10,000 rows makes as many calls as
+    one of 10 (a per-row loop would make thousands more). The time it takes is in
+    bench/bench_codec_batch.py."""
+    counts = {}
+    for n in (10, 10_000):
+        m = measurement_batch(n, starts=(START,), ends=(1,))
+        e = estimate_batch(n)
+        data, data_e = encode_batch(m), encode_batch(e)
+        counts[n] = [
+            _python_calls(functools.partial(f, x))
+            for f, x in (
+                (encode_batch, m),
+                (decode_measurement_batch, data),
+                (encode_batch, e),
+                (decode_estimate_batch, data_e),
+            )
+        ]
+    assert counts[10_000] == counts[10], counts
