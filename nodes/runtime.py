@@ -103,6 +103,31 @@ class Pacer:
             stop.wait(delay)
 
 
+#: arrays at least this large [bytes] get their own memory map (glibc's initial default)
+MMAP_THRESHOLD_BYTES = 128 * 1024
+
+
+def fixed_malloc_threshold() -> bool:
+    """Keep glibc's mmap threshold at `MMAP_THRESHOLD_BYTES` for this process; True if set.
+
+    glibc raises its threshold each time a mapped block is freed, so after the first long run
+    an evaluator's scoring temporaries (float64 arrays of a run's samples, 144 kB at 18,000)
+    come from the heap, which keeps them after they are freed. At the fixed threshold each one
+    is mapped and given back. A no-op (False) where the C library is not glibc.
+    """
+    import ctypes
+    import ctypes.util
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(-3, MMAP_THRESHOLD_BYTES))  # -3 = M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 class CpuLatencyQos:
     """Hold the Linux PM QoS CPU latency at 0 µs while open (what `cyclictest` does for real-time
     runs): idle CPUs then poll instead of halting, so a sample arriving at an idle peer is not

@@ -74,3 +74,12 @@ def test_latency_is_never_negative_and_missing_stays_missing():
 
     lat = latency_of(np.array([1.0005, 2.0, np.nan]), np.array([1.0, 2.0001, 3.0]))
     assert lat[0] == pytest.approx(0.5) and lat[1] == 0.0 and np.isnan(lat[2])
+
+
+@pytest.mark.timeout(30)
+def test_the_malloc_threshold_is_fixed_where_the_c_library_is_glibc():
+    import platform
+
+    from nodes.runtime import fixed_malloc_threshold
+
+    assert fixed_malloc_threshold() is (platform.libc_ver()[0] == "glibc")

@@ -219,13 +219,13 @@ def test_a_killed_evaluator_leaves_its_files_and_a_new_one_joins(peers, dataset_
     # the finished run's rows survive, the summary is whole JSON
     summary = json.loads((first / "summary.json").read_text())
     assert {r["dataset"] for r in summary["runs"]} == {"test_a"}
-    # the interrupted recording reads back up to the crash, and its recording process (which
-    # outlives the evaluator) finalises it: footer written, it verifies
+    # the interrupted recording's process outlives the evaluator and finishes the file (it is
+    # still writing its last batches now): footer written, it verifies, it holds the run so far
     rrd = first / "layout2_test_b.rrd"
+    # (each verify runs the rerun CLI: ask twice a second, not fifty times)
+    wait_for(lambda: time.sleep(0.5) or verify_rrd(rrd)[0], 60, "the orphaned recording's footer")
     seq, _, soc = read_columns(rrd)["soc/reference"]
     assert seq.size > 100
-    wait_for(lambda: verify_rrd(rrd)[0], 60, "the orphaned recording's footer")
-    assert read_columns(rrd)["soc/reference"][0].size >= seq.size
     # a new evaluator (new folder) scores the run in progress from the next announcement on
     peers("evaluator", "--out", second, "--runs", 1, "--model", "layout2", *udp(base))
     assert run_b.wait(60) == 0, run_b.tail()

@@ -52,6 +52,7 @@ from nodes.runtime import (
     CpuLatencyQos,
     StopFlag,
     add_low_latency_arg,
+    fixed_malloc_threshold,
     percentiles,
     plant_silent_s,
     write_ready_file,
@@ -631,6 +632,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model: {exc}") from None
+    fixed_malloc_threshold()  # scoring's large temporaries go back to the OS after each run
     warm_up(resolver)
     if args.mf4:
         from nodes.evaluator.export import check_format
