@@ -789,12 +789,10 @@ class RecorderProcess:
         _OPEN.discard(self)
         if self._send(("close", compact)):
             self.samples_logged = self._reply(timeout_s)
-        if self.samples_logged is None:
+        if self.samples_logged is None:  # (its RunRecorder logs the file written)
             log.error(
                 "recording %s: its process failed (exit code %s)", self.path, self._proc.exitcode
             )
-        else:
-            log.info("recording written: %s", self.path)
         if not hold or self.samples_logged is None:
             self._end()
 
