@@ -300,7 +300,10 @@ class _Layout:
         self.fixed_size = offset
         self.struct = struct.Struct(fmt)
         self.string_keys = [_fixstr(n) + b"\xd9" for n in self.strings]
-        self.encode_fast, self.decode_fast = _compile(self, cls, names)
+        self.names = tuple(names)
+        self.encode_fast, self.decode_fast, self.encode_values, self.decode_values = _compile(
+            self, cls, names
+        )
 
     def pack(self, values: list[Any]) -> bytes:
         ordered = [values[i] for i in self.index]
@@ -320,7 +323,10 @@ def _compile(lay: _Layout, cls: type, names: list[str]):
     - ``encode_fast(msg)``: the canonical bytes, or None when a value is not already in its
       normalised form and range (the full `_validate` then converts it or names it);
     - ``decode_fast(data)``: the message of a payload in exactly the canonical form with every
-      value valid, else None (any other encoding, or a bad value, takes the full path).
+      value valid, else None (any other encoding, or a bad value, takes the full path);
+    - ``encode_values(*values)`` / ``decode_values(data)``: the same on a tuple of the field
+      values in field order, for hot paths that need no message object (`encode_fields`,
+      `Decoder.decode_fields`).
 
     Both apply the rules of `_CHECKS` (see `_fast_rule`) with no per-field loop."""
     ns: dict[str, Any] = {
@@ -349,14 +355,14 @@ def _compile(lay: _Layout, cls: type, names: list[str]):
         ns[f"SK{j}"] = key
     all_ok = " and ".join(f"({c})" for c in conds)
     packed = ", ".join(f"KEYS[{j}], {var[n]}" for j, n in enumerate(lay.numbers))
-    enc = ["def encode_fast(msg):"]
-    enc += [f"    {var[n]} = msg.{n}" for n in names]
-    enc += [f"    if not ({all_ok}):", "        return None"]
+    body = [f"    if not ({all_ok}):", "        return None"]
     parts = ["PREFIX", f"S.pack({packed})"]
     for j, n in enumerate(lay.strings):
-        enc.append(f"    r{j} = {var[n]}.encode('ascii')")
+        body.append(f"    r{j} = {var[n]}.encode('ascii')")
         parts += [f"SK{j}", f"bytes((len(r{j}),))", f"r{j}"]
-    enc.append(f"    return b''.join(({', '.join(parts)},))")
+    body.append(f"    return b''.join(({', '.join(parts)},))")
+    enc = ["def encode_fast(msg):", *(f"    {var[n]} = msg.{n}" for n in names), *body]
+    enc += ["", f"def encode_values({', '.join(var[n] for n in names)}):", *body]
     # decode: numbers come out of struct as float / int (uint64), so only ranges and strings
     # need checking
     dec = [
@@ -385,9 +391,11 @@ def _compile(lay: _Layout, cls: type, names: list[str]):
     dec += ["    if pos != n:", "        return None"]
     checks = [c for n, c in zip(names, conds, strict=True) if n not in _UINT_FIELDS]
     dec += [f"    if not ({' and '.join(f'({c})' for c in checks)}):", "        return None"]
-    dec.append(f"    return cls({', '.join(var[n] for n in names)})")
-    exec("\n".join(enc) + "\n\n" + "\n".join(dec), ns)  # noqa: S102 - our own generated code
-    return ns["encode_fast"], ns["decode_fast"]
+    values = ", ".join(var[n] for n in names)
+    dec_values = ["def decode_values(data):", *dec[1:], f"    return ({values},)"]
+    dec.append(f"    return cls({values})")
+    exec("\n".join([*enc, "", *dec, "", *dec_values]), ns)  # noqa: S102 - our own generated code
+    return ns["encode_fast"], ns["decode_fast"], ns["encode_values"], ns["decode_values"]
 
 
 _LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls) for cls in MESSAGE_TYPES.values()}
@@ -416,6 +424,16 @@ def encode(msg: Message) -> bytes:
     if len(data) > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"message of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     return data
+
+
+def encode_fields(cls: type, *values: Any) -> bytes:
+    """``encode(cls(*values))`` (`values` in field order) without building the message when the
+    values are already in their normalised form: the same bytes, the same errors."""
+    lay = _LAYOUTS.get(cls)
+    if lay is None:
+        raise TypeError(f"not a wire message type: {_show(cls)}")
+    data = lay.encode_values(*values)
+    return encode(cls(*values)) if data is None else data
 
 
 def unpack_map(data: bytes | bytearray | memoryview) -> dict:
@@ -454,6 +472,21 @@ class Decoder:
         self._accepted = {t.TYPE: t for t in (types or MESSAGE_TYPES.values())}
         self._accepts_text = ", ".join(self._accepted)
         self._fast = [_LAYOUTS[t].decode_fast for t in self._accepted.values()]
+        one = _LAYOUTS[types[0]] if len(types) == 1 else None
+        self._values = one.decode_values if one else None
+        self._names = one.names if one else ()
+
+    def decode_fields(self, data: bytes | bytearray | memoryview) -> tuple:
+        """``decode(data)``'s field values as a tuple in field order, without building the
+        message on the hot path (a single-type decoder only); the same checks and errors."""
+        if self._values is None:
+            raise TypeError("decode_fields needs a decoder of one message type")
+        if len(data) <= MAX_PAYLOAD_BYTES:
+            values = self._values(data)
+            if values is not None:
+                return values
+        msg = self.decode(data)
+        return tuple(getattr(msg, n) for n in self._names)
 
     @classmethod
     def for_stream(cls, stream: str) -> Decoder:

@@ -21,7 +21,7 @@ from codec import (
     encode,
 )
 from codec.keys import STREAMS, alive_prefix, key, liveliness_key, validate_rig
-from codec.messages import MAX_STR_LEN, STREAM_TYPES, UINT64_MAX, wire_layout
+from codec.messages import MAX_STR_LEN, STREAM_TYPES, UINT64_MAX, encode_fields, wire_layout
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -318,3 +318,38 @@ def test_canonical_payload_with_a_bad_string_is_named():
     data = encode(msg).replace(b"layout2", b"layout\x07")
     with pytest.raises(DecodeError, match="model"):
         Decoder(Estimate).decode(data)
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_field_tuples_are_the_messages_own(msg):
+    """encode_fields / decode_fields: the hot paths without message objects give the same bytes,
+    values and errors as encode / decode, for canonical and for other encodings."""
+    cls = type(msg)
+    values = dataclasses.astuple(msg)
+    canonical = encode(msg)
+    assert encode_fields(cls, *values) == canonical
+    other = msgpack.packb(msgpack.unpackb(canonical, raw=False) | {"later": 1}, use_bin_type=True)
+    decoder = Decoder(cls)
+    fast, full = decoder.decode_fields(canonical), dataclasses.astuple(decoder.decode(canonical))
+    assert fast == decoder.decode_fields(other) == full == values
+    assert [type(v) for v in fast] == [type(v) for v in full]
+
+
+def test_field_tuples_check_like_the_messages():
+    # a value not in its normalised form takes the full path: converted, or named
+    assert encode_fields(Measurement, 3, 1, 2, 50, 25) == encode(Measurement(3, 1, 2, 50, 25))
+    with pytest.raises(DecodeError, match="current_A"):
+        encode_fields(Measurement, 3, 1.0, math.nan, 50.0, 25.0)
+    data = bytearray(encode(SAMPLES[0]))
+    offset = dict((n, o) for n, o, _ in wire_layout(Measurement))["voltage_V"]
+    data[offset : offset + 8] = struct.pack(">d", math.inf)
+    with pytest.raises(DecodeError, match="voltage_V"):
+        Decoder(Measurement).decode_fields(bytes(data))
+    with pytest.raises(DecodeError, match="unexpected message type 'estimate'"):
+        Decoder(Measurement).decode_fields(encode(SAMPLES[3]))
+    with pytest.raises(DecodeError, match="exceeds"):
+        Decoder(Measurement).decode_fields(bytes(MAX_PAYLOAD_BYTES + 1))
+    with pytest.raises(TypeError, match="one message type"):
+        Decoder().decode_fields(encode(SAMPLES[0]))
+    with pytest.raises(TypeError, match="not a wire message type"):
+        encode_fields(dict, 1)

@@ -33,7 +33,7 @@ from codec.batch import (
     encode_batch,
 )
 from codec.keys import ROOT
-from codec.messages import Decoder, Estimate, Measurement, RunControl, encode
+from codec.messages import Decoder, Estimate, Measurement, RunControl, encode_fields
 from nodes.estimator.fleet import FleetEstimator, Row, ShardRing
 from nodes.runtime import StopFlag, write_ready_file
 
@@ -168,8 +168,7 @@ class FleetPeer:
             self.t.release_rig(rig)
 
     def _on_measurement(self, rig: str, payload: bytes) -> None:
-        m = self._meas_decoder.decode(payload)
-        row = Row(rig, m.seq, m.time_s, m.current_A, m.voltage_V, m.temperature_C)
+        row = Row(rig, *self._meas_decoder.decode_fields(payload))
         with self._cond:
             self._pending.append(row)
             n = len(self._pending)
@@ -261,7 +260,7 @@ class FleetPeer:
         for a in answers:
             try:
                 self.t.rig_publisher(a.key, "estimate").put(
-                    encode(Estimate(a.seq, a.time_s, a.soc, model, per_row_us))
+                    encode_fields(Estimate, a.seq, a.time_s, a.soc, model, per_row_us)
                 )
             except Exception:  # session closing, or a bug: never kill the stepper
                 log.exception("rig %s: publishing the estimate failed", a.key)

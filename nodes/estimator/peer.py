@@ -42,7 +42,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from codec.keys import is_rig_pattern, validate_rig
-from codec.messages import SOC_ESTIMATE_RANGE, Decoder, Estimate, Measurement, RunControl, encode
+from codec.messages import (
+    SOC_ESTIMATE_RANGE,
+    Decoder,
+    Estimate,
+    Measurement,
+    RunControl,
+    encode_fields,
+)
 from nodes.argtypes import fraction, int_at_least, positive_float
 from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
@@ -295,7 +302,10 @@ class EstimatorService:
 
     def on_measurement(self, rig: str, payload: bytes) -> bytes | None:
         """The encoded estimate answering `payload`, or None when there is nothing to answer."""
-        msg = self._measurement_decoder.decode(payload)
+        # field values, not a Measurement: the hot path builds no message objects
+        seq, time_s, current_A, voltage_V, temperature_C = self._measurement_decoder.decode_fields(
+            payload
+        )
         with self._lock:
             state = self._rig(rig)
             if state.run_id is None:
@@ -303,36 +313,26 @@ class EstimatorService:
                 return None
             state.last_seen_s = time.monotonic()
             if state.last_seq is not None:
-                if msg.seq == state.last_seq:
+                if seq == state.last_seq:
                     state.resent += 1
                     return state.last_reply
-                if msg.seq < state.last_seq:
+                if seq < state.last_seq:
                     state.stale += 1
                     return None
             dt_s = (
-                state.sample_period_s
-                if state.last_time_s is None
-                else msg.time_s - state.last_time_s
+                state.sample_period_s if state.last_time_s is None else time_s - state.last_time_s
             )
             t0 = time.perf_counter_ns()
-            soc = state.estimator.step(msg.current_A, msg.voltage_V, msg.temperature_C, dt_s)
+            soc = state.estimator.step(current_A, voltage_V, temperature_C, dt_s)
             compute_us = (time.perf_counter_ns() - t0) / 1000.0
             if not math.isfinite(soc):
-                raise ValueError(f"estimator produced a non-finite SOC {soc!r} at seq {msg.seq}")
+                raise ValueError(f"estimator produced a non-finite SOC {soc!r} at seq {seq}")
             lo, hi = SOC_ESTIMATE_RANGE
             if not lo <= soc <= hi:  # a diverged estimate must still reach the evaluator
                 state.clipped += 1
                 soc = min(max(soc, lo), hi)
-            reply = encode(
-                Estimate(
-                    seq=msg.seq,
-                    time_s=msg.time_s,
-                    soc=soc,
-                    model=state.estimator.model_id,
-                    compute_us=compute_us,
-                )
-            )
-            state.last_seq, state.last_time_s, state.last_reply = msg.seq, msg.time_s, reply
+            reply = encode_fields(Estimate, seq, time_s, soc, state.estimator.model_id, compute_us)
+            state.last_seq, state.last_time_s, state.last_reply = seq, time_s, reply
             state.answered += 1
             self._store_state(rig, state)
             return reply
