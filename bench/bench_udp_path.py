@@ -38,7 +38,7 @@ LOOPBACK = "127.0.0.1"
 
 def _transport_echo(port_in: int, port_out: int, with_codec: bool, ready, stop) -> None:
     """Child: UdpTransport listening on `port_in`, answering to `port_out`."""
-    from codec.messages import Decoder, Estimate, Measurement, encode
+    from codec.messages import Decoder, Estimate, Measurement, encode_fields
     from nodes.transport.udp import Addr, UdpTransport
 
     t = UdpTransport(
@@ -49,9 +49,9 @@ def _transport_echo(port_in: int, port_out: int, with_codec: bool, ready, stop) 
     if with_codec:
         decoder = Decoder(Measurement)
 
-        def answer(payload: bytes) -> None:
-            m = decoder.decode(payload)
-            pub.put(encode(Estimate(m.seq, m.time_s, 0.5, "bench", 1.0)))
+        def answer(payload: bytes) -> None:  # the estimator's own decode and encode
+            seq, time_s, _i, _v, _t = decoder.decode_fields(payload)
+            pub.put(encode_fields(Estimate, seq, time_s, 0.5, "bench", 1.0))
 
         t.subscribe("measurement", answer)
     else:
@@ -195,8 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     prev = None
     for name, s in stats.items():
         s["ratio_to_raw_p50"] = s["p50"] / floor
-        s["stage_cost_p50_us"] = None if prev is None else s["p50"] - stats[prev]["p50"]
-        prev = name
+        # the chain raw -> transport -> codec -> models; a --program stands on its own
+        chained = prev is not None and name not in programs
+        s["stage_cost_p50_us"] = s["p50"] - stats[prev]["p50"] if chained else None
+        if name not in programs:
+            prev = name
     if args.json:
         print(json.dumps({"rate_hz": 10, "rounds": args.rounds, "stages": stats}))
     else:
