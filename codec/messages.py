@@ -7,7 +7,8 @@ from 0), followed by the fields of its type. `encode` writes one canonical form 
 client (a Simulink Byte Pack block) can produce and read messages; floats survive the wire bit
 for bit. `Decoder` accepts any valid msgpack encoding of the same map. Unknown keys are ignored
 (forward compatibility: a later schema may add fields, always with defaults); an unknown ``v``
-or ``type`` is rejected.
+or ``type`` is rejected. Hot paths that need no message object use `encode_fields` and
+`Decoder.decode_fields` (a tuple of field values in field order; same bytes, checks, errors).
 
 Validation rules (the same in `encode` and `Decoder.decode`, so a peer never sends what its
 partner rejects):
