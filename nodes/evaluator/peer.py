@@ -527,15 +527,19 @@ class Evaluator:
         cur = self.collector.current
         if cur is not None and not stopping:
             gone = self.collector.plant_gone_s
-            # a grace time: a plant that ends normally drops its token right after the end,
-            # and a router restart drops every token for a moment
-            if gone is not None and now - gone > PLANT_GONE_GRACE_S:
-                self.collector.abort("its plant left (liveliness token gone)", now)
-            self.collector.abort(
-                f"its plant fell silent for {plant_silent_s(cur.sample_period_s):g} s",
-                now,
-                silent_for_s=plant_silent_s(cur.sample_period_s),
-            )
+            if gone is not None:
+                # a grace time: a plant that ends normally drops its token right after the end,
+                # and a router restart drops every token for a moment. While the token is gone,
+                # the run's fate is the token's: silence (a plant killed stops both at once)
+                # would otherwise win or lose a race against it
+                if now - gone > PLANT_GONE_GRACE_S:
+                    self.collector.abort("its plant left (liveliness token gone)", now)
+            else:
+                self.collector.abort(
+                    f"its plant fell silent for {plant_silent_s(cur.sample_period_s):g} s",
+                    now,
+                    silent_for_s=plant_silent_s(cur.sample_period_s),
+                )
             self.record_pending(cur, now)
         for st in self.collector.take_finished(now, stopping):
             self.finish(st)
