@@ -459,6 +459,11 @@ def unpack_map(data: bytes | bytearray | memoryview) -> dict:
     return obj
 
 
+def _check_size(data: bytes | bytearray | memoryview) -> None:
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+
+
 class Decoder:
     """Decodes and validates payloads of one stream. Build once per stream, reuse per message.
 
@@ -482,11 +487,11 @@ class Decoder:
         message on the hot path (a single-type decoder only); the same checks and errors."""
         if self._values is None:
             raise TypeError("decode_fields needs a decoder of one message type")
-        if len(data) <= MAX_PAYLOAD_BYTES:
-            values = self._values(data)
-            if values is not None:
-                return values
-        msg = self.decode(data)
+        _check_size(data)
+        values = self._values(data)
+        if values is not None:
+            return values
+        msg = self._decode_full(data)
         return tuple(getattr(msg, n) for n in self._names)
 
     @classmethod
@@ -500,14 +505,17 @@ class Decoder:
             ) from None
 
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
-        if len(data) > MAX_PAYLOAD_BYTES:
-            raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        _check_size(data)
         # the hot path: a payload in exactly the canonical form `encode` writes, read at its
         # fixed offsets; anything else (another encoder's map, or a bad value) takes the full path
         for decode_fast in self._fast:
             msg = decode_fast(data)
             if msg is not None:
                 return msg
+        return self._decode_full(data)
+
+    def _decode_full(self, data: bytes | bytearray | memoryview) -> Message:
+        """Any valid msgpack encoding of an accepted type, checked field by field."""
         obj = unpack_map(data)
         tag = obj["type"]
         cls = self._accepted.get(tag) if type(tag) is str else None
