@@ -61,20 +61,14 @@ def _transport_echo(port_in: int, port_out: int, with_codec: bool, ready, stop) 
     t.close()
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
-
-
 class _EchoClient:
     """A blocking client socket for one transport-echo child."""
 
-    def __init__(self, ctx, with_codec: bool, stop) -> None:
+    def __init__(self, ctx, with_codec: bool, stop, port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((LOOPBACK, 0))
         self.sock.settimeout(1.0)
-        self.target = (LOOPBACK, _free_port())
+        self.target = (LOOPBACK, port)
         self.ready = ctx.Event()
         self.proc = ctx.Process(
             target=_transport_echo,
@@ -91,18 +85,6 @@ class _EchoClient:
         except TimeoutError:
             return float("nan")
         return (time.perf_counter() - t0) * 1e6
-
-
-def _stats(values: list[float]) -> dict:
-    a = np.asarray(values, float)
-    ok = a[np.isfinite(a)]
-    return {
-        "p50": float(np.percentile(ok, 50)),
-        "p90": float(np.percentile(ok, 90)),
-        "p99": float(np.percentile(ok, 99)),
-        "answered": int(ok.size),
-        "sent": int(a.size),
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--program {item!r}: expected NAME=PATH of an existing program")
         programs[name] = Path(path).resolve()
 
-    from nodes.bench import UdpPing, _echo_server, _Rows
+    from nodes.bench import UdpPing, _echo_server, _Rows, _rtt_stats
     from nodes.demo import ensure_datasets
     from nodes.launcher import Peer
     from nodes.transport import free_udp_port_base, udp_loopback_args
@@ -141,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     raw_port = free_udp_port_base()
     raw = ctx.Process(target=_echo_server, args=(raw_port, raw_ready, stop), daemon=True)
     raw.start()
-    echoes = {"transport": _EchoClient(ctx, False, stop), "codec": _EchoClient(ctx, True, stop)}
+    echoes = {
+        name: _EchoClient(ctx, with_codec, stop, free_udp_port_base())
+        for name, with_codec in (("transport", False), ("codec", True))
+    }
     peers, pings = [], {}
     try:
         for model in args.models:
@@ -190,7 +175,11 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
         for peer in peers:
             peer.stop()
-    stats = {name: _stats(v) for name, v in rtt.items()}
+    stats = {}
+    for name, values in rtt.items():
+        s = stats[name] = _rtt_stats(values)  # p50, p99, max, mean, samples (answered)
+        s["p90"] = float(np.nanpercentile(values, 90))
+        s["sent"] = len(values)
     floor = stats["raw"]["p50"]
     prev = None
     for name, s in stats.items():
