@@ -7,7 +7,9 @@ One client pings, interleaved (each stage sees 10 Hz; the machine's drift hits a
   (the peers' UDP path with no decode: poll, source check, guarded callback, put);
 - ``codec``: the same plus decoding the Measurement and encoding an Estimate;
 - one ``soc-hil estimator --transport udp --no-state`` per ``--models`` entry (default
-  coulomb, whose step is a few float operations, and layout2, the NARX network);
+  coulomb, whose step is a few float operations, and layout2, the NARX network), and the same
+  with ``--no-rehearsal`` (``<model>-cold``: no rehearsal of the step before each sample;
+  ``--no-cold`` leaves these out);
 - with ``--program NAME=PATH``: another UDP estimator program with the same flags, e.g. the
   generated C peer (``soc-hil export-c --model layout2 --out build/c_layout2``, then
   ``--program c_layout2=build/c_layout2/soc_hil_estimator``).
@@ -98,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME=PATH",
         help="also measure this UDP estimator program (repeatable)",
     )
+    ap.add_argument(
+        "--no-cold", action="store_true", help="leave out the estimators run with --no-rehearsal"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if args.rounds < 10:
@@ -128,16 +133,20 @@ def main(argv: list[str] | None = None) -> int:
         for name, with_codec in (("transport", False), ("codec", True))
     }
     peers, pings = [], {}
+    variants = [(m, m, []) for m in args.models]
+    if not args.no_cold:
+        variants += [(f"{m}-cold", m, ["--no-rehearsal"]) for m in args.models]
+    alone = {name for name, _, extra in variants if extra} | set(programs)
     try:
-        for model in args.models:
+        for name, model, extra in variants:
             base = free_udp_port_base()
             peer = Peer(
                 "estimator",
-                ["--model", model, "--no-state", *udp_loopback_args(base)],
+                ["--model", model, "--no-state", *extra, *udp_loopback_args(base)],
                 log_dir=work,
             )
             peers.append(peer)
-            pings[model] = base
+            pings[name] = base
         for name, path in programs.items():
             base = free_udp_port_base()
             peers.append(
@@ -184,10 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     prev = None
     for name, s in stats.items():
         s["ratio_to_raw_p50"] = s["p50"] / floor
-        # the chain raw -> transport -> codec -> models; a --program stands on its own
-        chained = prev is not None and name not in programs
+        # the chain raw -> transport -> codec -> models; cold models and programs stand alone
+        chained = prev is not None and name not in alone
         s["stage_cost_p50_us"] = s["p50"] - stats[prev]["p50"] if chained else None
-        if name not in programs:
+        if name not in alone:
             prev = name
     if args.json:
         print(json.dumps({"rate_hz": 10, "rounds": args.rounds, "stages": stats}))

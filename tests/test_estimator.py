@@ -103,3 +103,39 @@ def test_loop_diagnostics_predict_the_closed_loop(datasets, layout):
     # Over 1800 s (several τ) the error from the true start nears the settling offset.
     err = _run(layout, ds) - ds.soc
     assert abs(np.mean(err[-3000:]) - diag["loop_settling_offset"]) < 0.002
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("spec", ["coulomb", "ekf", "layout1", "layout2", "lg_hg2_layout2"])
+def test_rehearse_returns_the_next_step_and_changes_nothing(datasets, spec):
+    """Rehearsals between the steps (over more than one 500-sample moving-average wrap) leave
+    every estimate bit for bit as without them."""
+    ds = datasets["test_a"]
+    n = 1300
+    cell = spec.startswith("lg_hg2")  # a cell model: the pack's 14s11p scaled to one cell
+    i_scale, v_scale = (1 / 11, 1 / 14) if cell else (1.0, 1.0)
+    rows = list(
+        zip(
+            (ds.current_A[:n] * i_scale).tolist(),
+            (ds.voltage_V[:n] * v_scale).tolist(),
+            ds.temperature_C[:n].tolist(),
+            strict=True,
+        )
+    )
+    plain, rehearsed = make_estimator(spec), make_estimator(spec)
+    plain.reset(0.7)
+    rehearsed.reset(0.7)
+    for k, (i, v, t) in enumerate(rows):
+        if k % 3 == 0:  # also a rehearsal of other values: it must leave no trace either
+            rehearsed.rehearse(-i, v + 0.1, t, 0.1)
+        preview = rehearsed.rehearse(i, v, t, 0.1)
+        got, want = rehearsed.step(i, v, t, 0.1), plain.step(i, v, t, 0.1)
+        assert preview == got == want, (k, preview, got, want)
+    # a rejected sample is rehearsed as rejected: the previous estimate
+    assert rehearsed.rehearse(float("nan"), 50.0, 25.0, 0.1) == want
+
+
+def test_rehearse_before_reset_is_an_error():
+    est = make_estimator("layout2")
+    with pytest.raises(RuntimeError, match="reset"):
+        est.rehearse(1.0, 50.0, 25.0, 0.1)

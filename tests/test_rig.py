@@ -130,6 +130,22 @@ def test_paced_run_counts_no_late_estimates_at_50x(zenoh_transports, dataset_dir
     assert hil["late"] <= hil["received"] and hil["latency_ms"]["p50"] < 100
 
 
+@pytest.mark.timeout(60)
+def test_paced_udp_run_with_rehearsals_is_identical_to_simulation(
+    udp_transports, dataset_dir, tmp_path
+):
+    """At 5x real time (20 ms a sample) the estimator rehearses its step before the samples;
+    the estimates are still bit for bit the simulation's."""
+    est_t, eval_t, plant_t = (udp_transports(r) for r in ("estimator", "evaluator", "plant"))
+    run = run_from_csv(dataset_dir / "test_a.csv", limit=120)
+    peers = Peers(est_t, eval_t, plant_t, tmp_path, model="layout2")
+    stats = peers.plant(run, pace="5x")
+    summary = peers.finish()
+    assert stats["answered"] == run.n
+    check_lossless(summary, run, model="layout2", resent=stats["resent"])
+    assert est_t.counters("measurement").rehearsals > run.n // 2
+
+
 class SlowSteps:
     """An estimator that sleeps `delay_s` in the step calls numbered in `slow` (from 0)."""
 
@@ -251,6 +267,23 @@ def test_estimator_service_answers_a_repeat_from_cache_and_drops_stale():
     assert d.decode(service.on_measurement("rig", _meas(0))).soc == pytest.approx(
         0.5 - 10.0 * 0.1 / (25.0 * 3600), abs=1e-12
     )
+
+
+def test_estimator_service_rehearsal_changes_no_answer_and_no_counter():
+    plain, rehearsed = EstimatorService("layout2"), EstimatorService("layout2")
+    rehearsed.rehearse("rig")  # an unknown rig: nothing to do
+    _start(plain)
+    _start(rehearsed)
+    rehearsed.rehearse("rig")  # before the first answer: nothing to replay
+    d = Decoder(Estimate)
+    for k in range(600):  # past the 500-sample moving-average wrap
+        current = 10.0 + (k % 7)
+        a = d.decode(plain.on_measurement("rig", _meas(k, current, 50.0 - 0.001 * k)))
+        b = d.decode(rehearsed.on_measurement("rig", _meas(k, current, 50.0 - 0.001 * k)))
+        rehearsed.rehearse("rig")
+        assert (a.seq, a.soc) == (b.seq, b.soc)
+    p, r = plain.rigs["rig"], rehearsed.rigs["rig"]
+    assert (p.answered, p.resent, p.stale, p.last_seq) == (r.answered, r.resent, r.stale, 599)
 
 
 def test_estimator_state_is_per_rig():

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
+import time
 
 import pytest
 
@@ -276,3 +278,65 @@ def _pending(transport) -> bool:
         return st.unpack("i", buf)[0] > 0
 
     return queued("run") and queued("measurement")
+
+
+def test_rehearsal_schedule():
+    from nodes.transport.base import REHEARSAL_LEAD_S, RateLimited, Rehearsal, StreamCounters
+
+    r = Rehearsal("measurement", lambda: None, StreamCounters(), RateLimited(logging.getLogger()))
+    r.arrived(10.0)
+    assert r.due_s is None  # one sample: no period yet
+    r.arrived(10.1)
+    assert r.due_s == pytest.approx(10.2 - REHEARSAL_LEAD_S)
+    r.arrived(10.208)  # a late sample moves the running period by 1/8 of the difference
+    assert r.due_s == pytest.approx(10.208 + 0.101 - REHEARSAL_LEAD_S)
+    r.arrived(10.6)  # off by more than half: the period restarts from this interval
+    assert r.due_s == pytest.approx(10.6 + 0.392 - REHEARSAL_LEAD_S)
+    r.run()
+    assert r.due_s is None  # once per sample
+    r.arrived(10.601)  # back to back: nothing to rehearse
+    assert r.due_s is None
+    r.arrived(30.0)  # too slow to predict
+    assert r.due_s is None
+
+
+def test_rehearsal_runs_between_periodic_datagrams_and_may_fail(udp_transports, caplog):
+    estimator = udp_transports("estimator")
+    arrivals: list[float] = []
+    rehearsals: list[float] = []
+
+    def on_measurement(payload: bytes) -> None:
+        arrivals.append(time.monotonic())
+
+    def rehearse() -> None:
+        rehearsals.append(time.monotonic())
+        if len(rehearsals) % 3 == 0:
+            raise RuntimeError("a failing rehearsal")
+
+    estimator.subscribe("measurement", on_measurement, rehearse=rehearse)
+    target = estimator.bound_address("measurement")
+    period_s, n = 0.04, 15
+    t0 = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        send_raw(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)), target)
+    assert wait_until(lambda: len(arrivals) == n)
+    c = estimator.counters("measurement")
+    assert c.received == n and c.errors == 0  # the failures cost no datagram
+    assert c.rehearsals == len(rehearsals)
+    # from the third datagram on (a period is known), one rehearsal is due before each; a
+    # loaded machine may miss some, never run one outside the gap before its datagram
+    assert len(rehearsals) >= (n - 2) // 2, (rehearsals, arrivals)
+    for t in rehearsals:
+        after = [a for a in arrivals if a > t]
+        before = [a for a in arrivals if a <= t]
+        assert after and len(before) >= 2
+        assert after[0] - t < period_s / 2
+    assert "rehearsal failed" in caplog.text
+    # a burst (back to back) is not rehearsed
+    count = c.rehearsals
+    for k in range(n, n + 30):
+        send_raw(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)), target)
+    assert wait_until(lambda: len(arrivals) == n + 30)
+    time.sleep(0.1)
+    assert c.rehearsals <= count + 1  # at most the one due when the burst began

@@ -20,6 +20,10 @@ class Estimator(Protocol):
     measurement (positive current = discharge) and returns the SOC estimate (fraction). A
     non-finite input (or a non-positive ``dt_s``) is rejected: the previous estimate is returned
     and the state is left untouched.
+
+    Optional: ``rehearse(current_A, voltage_V, temperature_C, dt_s) -> float``, the estimate
+    ``step`` would return, with the state left exactly as it was. A live peer runs it just before
+    the next sample is due so that ``step`` then runs on warm caches (``docs/transports.md``).
     """
 
     name: str

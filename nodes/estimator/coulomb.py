@@ -43,3 +43,13 @@ class CoulombEstimator:
         if inputs_ok(current_A, voltage_V, temperature_C, dt_s):
             self._soc -= current_A * dt_s * self._scale
         return self._soc
+
+    def rehearse(
+        self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float
+    ) -> float:
+        """``step`` with the state left as it was (``Estimator`` docstring)."""
+        soc = self._soc
+        try:
+            return self.step(current_A, voltage_V, temperature_C, dt_s)
+        finally:
+            self._soc = soc

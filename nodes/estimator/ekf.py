@@ -267,3 +267,13 @@ class EkfEstimator:
         self._p22 = p22 - k2 * ph2
         self._soc, self._vrc = soc, vrc
         return soc
+
+    def rehearse(
+        self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float
+    ) -> float:
+        """``step`` with the state left as it was (``Estimator`` docstring)."""
+        state = self._soc, self._vrc, self._p11, self._p12, self._p22
+        try:
+            return self.step(current_A, voltage_V, temperature_C, dt_s)
+        finally:
+            self._soc, self._vrc, self._p11, self._p12, self._p22 = state

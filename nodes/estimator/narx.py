@@ -190,6 +190,16 @@ class MovingAverage:
             self._n += 1
         return self._sum / self._n
 
+    def mark(self) -> tuple:
+        """What `undo` needs to take back the next `push`."""
+        return self._i, self._buf[self._i], self._sum, self._n
+
+    def undo(self, mark: tuple) -> None:
+        """Back to the state of `mark` (taken just before one `push`)."""
+        i, old, self._sum, self._n = mark
+        self._buf[i] = old
+        self._i = i
+
 
 def input_series(
     arch: NarxArchitecture, current_A, voltage_V, temperature_C=None, dt_s=None
@@ -475,3 +485,19 @@ class NarxEstimator:
         self._yhist = [ys] + yh[:-1]
         self._soc = (ys + 1.0) * ((self._ymax - self._ymin) / 2.0) + self._ymin
         return self._soc
+
+    def rehearse(
+        self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float
+    ) -> float:
+        """``step`` with the state left as it was (``Estimator`` docstring): the histories are
+        rebound by ``step``, not changed in place, and a moving average's push is undone."""
+        if self._soc is None:
+            raise RuntimeError("call reset(initial_soc) before rehearse()")
+        saved = self._yhist, self._xhist, self._zl, self._soc
+        rings = [(ma, ma.mark()) for ma in (self._ma_i, self._ma_v) if ma is not None]
+        try:
+            return self.step(current_A, voltage_V, temperature_C, dt_s)
+        finally:
+            self._yhist, self._xhist, self._zl, self._soc = saved
+            for ma, mark in rings:
+                ma.undo(mark)

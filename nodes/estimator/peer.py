@@ -78,6 +78,7 @@ class RigState:
     last_seq: int | None = None
     last_time_s: float | None = None
     last_reply: bytes | None = None
+    last_payload: bytes | None = None  # the last answered measurement (what `rehearse` replays)
     answered: int = 0
     resent: int = 0
     stale: int = 0
@@ -333,9 +334,32 @@ class EstimatorService:
                 soc = min(max(soc, lo), hi)
             reply = encode_fields(Estimate, seq, time_s, soc, state.estimator.model_id, compute_us)
             state.last_seq, state.last_time_s, state.last_reply = seq, time_s, reply
+            state.last_payload = payload
             state.answered += 1
             self._store_state(rig, state)
             return reply
+
+    def rehearse(self, rig: str) -> None:
+        """Run `on_measurement`'s decode, step and encode on `rig`'s last measurement, changing
+        nothing (the estimator's ``rehearse``), so that the next sample, due shortly, runs on
+        warm caches. Nothing happens before the run's first answer, or for an estimator
+        without ``rehearse``."""
+        state = self.rigs.get(rig)
+        if state is None or state.run_id is None or state.last_payload is None:
+            return
+        rehearse = getattr(state.estimator, "rehearse", None)
+        if rehearse is None:
+            return
+        seq, time_s, current_A, voltage_V, temperature_C = self._measurement_decoder.decode_fields(
+            state.last_payload
+        )
+        with self._lock:
+            soc = rehearse(current_A, voltage_V, temperature_C, state.sample_period_s)
+            lo, hi = SOC_ESTIMATE_RANGE
+            if math.isfinite(soc):
+                encode_fields(
+                    Estimate, seq, time_s, min(max(soc, lo), hi), state.estimator.model_id, 0.0
+                )
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -367,6 +391,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--no-state", action="store_true", help="store nothing (a restart starts afresh)"
+    )
+    parser.add_argument(
+        "--no-rehearsal",
+        action="store_true",
+        help="do not rehearse the step shortly before each sample is due (UDP; the rehearsal "
+        "keeps the caches warm at 10 Hz and changes no state: docs/transports.md)",
     )
     fleet = parser.add_argument_group(
         "fleet (--rig PATTERN: every matching rig and gateway; see docs/fleet.md)"
@@ -404,8 +434,10 @@ def serve(
     stop: StopFlag,
     runs: int = 0,
     ready_file: str | None = None,
+    rehearse: bool = True,
 ) -> None:
-    """Subscribe and answer until `stop` is set (or `runs` runs have ended)."""
+    """Subscribe and answer until `stop` is set (or `runs` runs have ended); `rehearse`: run
+    `EstimatorService.rehearse` shortly before each sample is due."""
     rig = transport.rig
     estimates = transport.publisher("estimate")
 
@@ -427,7 +459,12 @@ def serve(
 
     transport.subscribe("run", on_run)
     # answered on the transport's receiving thread: no hand-off per sample
-    transport.subscribe("measurement", on_measurement, inline=True)
+    transport.subscribe(
+        "measurement",
+        on_measurement,
+        inline=True,
+        rehearse=(lambda: service.rehearse(rig)) if rehearse else None,
+    )
     transport.watch_alive(on_alive)
     transport.declare_alive("estimator")
     write_ready_file(ready_file)
@@ -527,7 +564,14 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="estimator") as transport:
         log.info("estimator %s on rig %s over %s", service.model_id, transport.rig, transport.name)
-        serve(transport, service, stop, args.runs, args.ready_file)
+        serve(
+            transport,
+            service,
+            stop,
+            args.runs,
+            args.ready_file,
+            rehearse=not args.no_rehearsal,
+        )
         stats = {
             rig: {
                 "answered": s.answered,

@@ -31,6 +31,7 @@ class StreamCounters:
     superseded: int = 0  #: latest_only: dropped because a newer payload arrived first
     probes: int = 0  #: UDP: subscriber probes answered (see `wait_for_subscribers`)
     bad_tag: int = 0  #: UDP with a key: datagrams with a missing or wrong HMAC tag, dropped
+    rehearsals: int = 0  #: rehearsals of the callback before a sample was due (`Rehearsal`)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -55,7 +56,13 @@ class Transport(Protocol):
     def publisher(self, stream: str) -> Publisher: ...
 
     def subscribe(
-        self, stream: str, callback: Callback, *, latest_only: bool = False, inline: bool = False
+        self,
+        stream: str,
+        callback: Callback,
+        *,
+        latest_only: bool = False,
+        inline: bool = False,
+        rehearse: Callable[[], None] | None = None,
     ) -> None: ...
 
     def wait_for_subscribers(self, stream: str, timeout_s: float) -> bool: ...
@@ -172,6 +179,69 @@ class Delivery:
             self._lock.release()
         else:
             log.warning("%s: callback still running after %g s at close", self.stream, timeout_s)
+
+
+#: a rehearsal is due this long before the next sample is expected [s]: long enough that it
+#: has ended when the sample comes (on cold caches it takes ~0.2-0.3 ms here), short enough
+#: that the caches are still warm then (they cool within milliseconds: docs/transports.md)
+REHEARSAL_LEAD_S = 0.0015
+#: streams faster than this period are not rehearsed [s]: back to back, the caches stay warm
+REHEARSAL_MIN_PERIOD_S = 0.01
+#: nor slower than this: the next sample's time is not predictable [s]
+REHEARSAL_MAX_PERIOD_S = 10.0
+
+
+class Rehearsal:
+    """When to rehearse a periodic stream's callback, and the guarded call of it.
+
+    The next sample is expected one period after the last one (the period: a running mean of
+    the intervals between samples, restarted when an interval is off by more than half); the
+    rehearsal is due `REHEARSAL_LEAD_S` before that, once per sample. A stream outside
+    `REHEARSAL_MIN_PERIOD_S`..`REHEARSAL_MAX_PERIOD_S` is not rehearsed. A failing rehearsal
+    is logged (rate-limited) and never raises out; each one run is counted (`rehearsals`).
+    """
+
+    def __init__(
+        self,
+        stream: str,
+        rehearse: Callable[[], None],
+        counters: StreamCounters,
+        limiter: RateLimited,
+    ) -> None:
+        self.stream = stream
+        self._rehearse = rehearse
+        self._counters = counters
+        self._limiter = limiter
+        self._last_s: float | None = None
+        self._period_s: float | None = None
+        self.due_s: float | None = None  #: monotonic time of the next rehearsal; None: none due
+
+    def arrived(self, now_s: float) -> None:
+        """A sample of the stream was handled at `now_s` (monotonic)."""
+        last, self._last_s = self._last_s, now_s
+        self.due_s = None
+        if last is None:
+            return
+        interval = now_s - last
+        period = self._period_s
+        if period is None or abs(interval - period) > 0.5 * period:
+            period = interval
+        else:
+            period += 0.125 * (interval - period)
+        self._period_s = period
+        if REHEARSAL_MIN_PERIOD_S <= period <= REHEARSAL_MAX_PERIOD_S:
+            self.due_s = now_s + period - REHEARSAL_LEAD_S
+
+    def run(self) -> None:
+        """Rehearse now (the due time is consumed)."""
+        self.due_s = None
+        self._counters.rehearsals += 1
+        try:
+            self._rehearse()
+        except Exception:
+            self._limiter.warning(
+                f"{self.stream}:rehearsal", "%s: rehearsal failed", self.stream, exc_info=True
+            )
 
 
 class LatestSlot:

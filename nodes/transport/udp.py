@@ -43,7 +43,7 @@ import select
 import socket
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +54,7 @@ from nodes.transport.base import (
     Delivery,
     LatestSlot,
     RateLimited,
+    Rehearsal,
     StreamCounters,
     check_payload,
     check_stream,
@@ -239,8 +240,10 @@ class _Entry:
         delivery: Delivery,
         slot: LatestSlot | None,
         tagger: Tagger | None = None,
+        rehearsal: Rehearsal | None = None,
     ) -> None:
         self.stream = stream
+        self.rehearsal = rehearsal
         self.sock = sock
         self.peers = peers
         self.delivery = delivery
@@ -277,8 +280,22 @@ class _ReceiverLoop:
         poller = select.poll()
         poller.register(self._wake_r, select.POLLIN)
         by_fd: dict[int, _Entry] = {}
+        rehearsed: list[_Entry] = []
         while True:
-            events = poller.poll()
+            dues = [e.rehearsal.due_s for e in rehearsed if e.rehearsal.due_s is not None]
+            # poll's timeout is whole milliseconds, rounded up: it wakes at most 1 ms late
+            timeout_ms = max(0.0, (min(dues) - time.monotonic()) * 1e3) if dues else None
+            events = poller.poll(timeout_ms)
+            if not events:  # a rehearsal is due, and no datagram came first
+                now = time.monotonic()
+                for entry in rehearsed:
+                    due = entry.rehearsal.due_s
+                    if due is not None and due <= now:
+                        entry.rehearsal.run()
+                        # the receive path too: on an empty socket, recvfrom fails at once
+                        # (EAGAIN), and the syscall's path is warm for the datagram to come
+                        self._receive(entry)
+                continue
             ready = []
             for fd, _ in events:
                 if fd != self._wake_r:
@@ -294,6 +311,8 @@ class _ReceiverLoop:
                     by_fd[entry.sock.fileno()] = entry
                     self._entries.append(entry)
                     poller.register(entry.sock, select.POLLIN)
+                    if entry.rehearsal is not None:
+                        rehearsed.append(entry)
             if len(ready) > 1:
                 ready.sort(key=lambda e: e.priority)
             for entry in ready:  # one datagram per readable socket per round: poll is level-
@@ -342,6 +361,8 @@ class _ReceiverLoop:
                 entry.sock.sendto(entry.probe_answer, source)
             return
         entry.deliver(data)
+        if entry.rehearsal is not None:  # after the answer went out: costs it nothing
+            entry.rehearsal.arrived(time.monotonic())
 
     def stop(self) -> None:
         """End the thread (a running callback is awaited), then the latest_only workers."""
@@ -465,13 +486,22 @@ class UdpTransport:
             return pub
 
     def subscribe(
-        self, stream: str, callback: Callback, *, latest_only: bool = False, inline: bool = False
+        self,
+        stream: str,
+        callback: Callback,
+        *,
+        latest_only: bool = False,
+        inline: bool = False,
+        rehearse: Callable[[], None] | None = None,
     ) -> None:
         """Bind `stream`'s local address and call `callback(payload)` for each accepted datagram
         (`latest_only`: only the newest one whenever the callback is free). One subscription
         per stream. Callbacks of all streams run in the transport's receiver thread in the order
         datagrams are read (a latest_only stream in its own thread); they never raise out.
-        (`inline` changes nothing: the receiver thread always calls the callback directly.)"""
+        (`inline` changes nothing: the receiver thread always calls the callback directly.)
+        `rehearse()`: run by the receiver thread shortly before the stream's next datagram is
+        expected (`Rehearsal`), so that the callback then runs on warm caches; it must change
+        nothing."""
         check_stream(stream)
         with self._lock:
             self._check_open()
@@ -486,8 +516,13 @@ class UdpTransport:
             sock = self._socket(local, stream)
             delivery = Delivery(stream, callback, self._counters[stream], self._limiter)
             slot = LatestSlot(delivery, f"udp-latest-{stream}") if latest_only else None
+            rehearsal = (
+                None
+                if rehearse is None
+                else Rehearsal(stream, rehearse, self._counters[stream], self._limiter)
+            )
             entry = self._receivers[stream] = _Entry(
-                stream, sock, peers, delivery, slot, self._tagger
+                stream, sock, peers, delivery, slot, self._tagger, rehearsal
             )
             if self._loop is None:
                 self._loop = _ReceiverLoop(self._limiter)
