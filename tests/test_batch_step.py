@@ -123,6 +123,7 @@ class Fleet:
     def __init__(self, batch: BatchStepper, make, seed: int, level: str = "pack") -> None:
         self.batch, self.make = batch, make
         self.rng = np.random.default_rng(seed)
+        self.split = np.random.default_rng(seed + 1)  # which rows are stepped alone (step_row)
         self.level = level
         self.rigs: dict[int, object] = {}  # slot -> scalar estimator
         self.lockstep: set[int] = set()  # slots stepped every tick with good inputs
@@ -178,7 +179,14 @@ class Fleet:
             bad = [math.nan, math.inf, -math.inf] + ([0.0, -0.1] if which == 3 else [])
             (i, v, t, dt)[which][k] = bad[int(rng.integers(len(bad)))]
             self.held_rows += 1
-        got = self.batch.step(slots, i, v, t, dt)
+        # about a third of the other rows are stepped alone, by step_row, the rest (and the
+        # lockstep rigs, whose rings wrap together) as one batch: a rig goes back and forth
+        # between the two paths
+        alone = (self.split.random(n) < 0.3) & ~np.isin(slots, list(self.lockstep))
+        got = np.empty(n)
+        got[~alone] = self.batch.step(slots[~alone], i[~alone], v[~alone], t[~alone], dt[~alone])
+        for k in np.flatnonzero(alone).tolist():
+            got[k] = self.batch.step_row(int(slots[k]), i[k], v[k], t[k], dt[k])
         want = np.array(
             [
                 self.rigs[s].step(a, b, c, d)
@@ -501,9 +509,18 @@ def test_block_sums_are_fsum_where_certified_property(rows):
             assert bits(got) == bits(math.fsum(row)), row
 
 
-def test_rings_of_adversarial_values_are_bit_identical(wraps):
+def test_rings_of_adversarial_values_are_bit_identical(wraps, monkeypatch):
     """Rigs whose currents and voltages sum to ties, cancel, repeat: each ring re-sum that
     cannot be certified goes to math.fsum, and the estimates stay the scalar ones."""
+    row_sums: list[bool] = []  # step_row's re-sums: certified or not
+    real = batch_mod._block_sum_round_float
+
+    def spy(hi, lo, mag):
+        total = real(hi, lo, mag)
+        row_sums.append(total is not None)
+        return total
+
+    monkeypatch.setattr(batch_mod, "_block_sum_round_float", spy)
     model = random_model(layout_architecture(2, temperature=True, average_window=9), seed=6)
     rng = np.random.default_rng(6)
     rows = _adversarial_rows(rng, 9)
@@ -517,12 +534,16 @@ def test_rings_of_adversarial_values_are_bit_identical(wraps):
         est.reset(0.5)
     for k in range(40):
         i, v = rows[:, k % 9], 50.0 + rows[::-1, (k + 4) % 9]
-        got = batch.step(slots, i, v, 25.0, 0.1)
+        if k % 2:  # every other tick each rig alone: half the re-sums (every 9 ticks) by step_row
+            got = [batch.step_row(s, a, b, 25.0, 0.1) for s, a, b in zip(slots, i, v, strict=True)]
+        else:
+            got = batch.step(slots, i, v, 25.0, 0.1)
         want = [
             e.step(a, b, 25.0, 0.1) for e, a, b in zip(ests, i.tolist(), v.tolist(), strict=True)
         ]
         assert_same_bits(got, want, f"tick {k}")
     assert sum(bad for _, bad in wraps) > 0  # some went to math.fsum
+    assert row_sums.count(False) > 0 and row_sums.count(True) > 0  # by step_row as well
 
 
 # --- ScalarBatch ---------------------------------------------------------------------------------

@@ -29,8 +29,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from nodes.estimator.base import Estimator, check_initial_soc
-from nodes.estimator.narx import NarxEstimator, NarxModel, scale
+from nodes.estimator.base import Estimator, check_initial_soc, inputs_ok
+from nodes.estimator.narx import NarxEstimator, NarxModel, _scalar_forward, scale
 
 __all__ = ["BatchStepper", "NarxBatch", "ScalarBatch", "make_batch"]
 
@@ -69,6 +69,11 @@ class BatchStepper(Protocol):
         sample [s], each (n,) (or a scalar for all rows). Returns the SOC estimates (n,) float64
         in the order of ``slots``; a row with a non-finite input or ``dt_s`` ≤ 0 returns its
         slot's previous estimate and leaves the slot's state untouched."""
+        ...
+
+    def step_row(self, slot: int, current_A, voltage_V, temperature_C, dt_s) -> float:
+        """``step([slot], ...)[0]`` for one slot, bit for bit, without numpy's cost per call
+        (a few microseconds instead of ~0.3 ms): what a fleet uses when few rows came."""
         ...
 
     def soc(self, slot: int) -> float:
@@ -275,6 +280,14 @@ class ScalarBatch(_Slots):
         self._last[s] = out
         return out
 
+    def step_row(self, slot: int, current_A, voltage_V, temperature_C, dt_s) -> float:
+        s = self._slot(slot)
+        soc = self._est[s].step(
+            float(current_A), float(voltage_V), float(temperature_C), float(dt_s)
+        )
+        self._last[s] = soc
+        return soc
+
 
 def _two_sum(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(s, e)`` with ``s = fl(a + b)`` and ``a + b == s + e`` exactly (finite, no overflow)."""
@@ -313,6 +326,26 @@ def block_sum_round(hi, lo, mag, n_terms: int) -> tuple[np.ndarray, np.ndarray]:
         gap = np.minimum(np.nextafter(r, np.inf) - r, r - np.nextafter(r, -np.inf))
         certified = (mag == 0.0) | ((r != 0.0) & (2.0 * mag < gap * 0.5 - np.abs(t)))
     return r + 0.0, certified  # + 0.0: an exact zero sum is +0.0, as math.fsum's
+
+
+def _two_sum_float(a: float, b: float) -> tuple[float, float]:
+    """:func:`_two_sum` on Python floats: the same IEEE operations."""
+    s = a + b
+    bb = s - a
+    e = a - (s - bb)
+    e += b - bb
+    return s, e
+
+
+def _block_sum_round_float(hi: float, lo: float, mag: float) -> float | None:
+    """:func:`block_sum_round` on one row: the sum, or None where it is not certified."""
+    r, t = _two_sum_float(hi, lo)
+    if mag == 0.0:
+        return r + 0.0
+    if r == 0.0 or not math.isfinite(r):
+        return None
+    gap = min(math.nextafter(r, math.inf) - r, r - math.nextafter(r, -math.inf))
+    return r + 0.0 if 2.0 * mag < gap * 0.5 - abs(t) else None
 
 
 class NarxBatch(_Slots):
@@ -373,6 +406,7 @@ class NarxBatch(_Slots):
         self._b2 = model.b2
         self._f = np.zeros((0, self._fill + 1))
         self._ma_buf = np.zeros((0, n_avg, self._window))
+        self._forward = _scalar_forward(model)  # step_row's network: the scalar runtime's
 
     def _resize_state(self, capacity: int) -> None:
         for name in ("_f", "_ma_buf"):
@@ -408,6 +442,73 @@ class NarxBatch(_Slots):
         if s_ok.size:
             self._advance(s_ok, i, v, t, dt)
         return self._last[s]
+
+    def step_row(self, slot: int, current_A, voltage_V, temperature_C, dt_s) -> float:
+        s = self._slot(slot)
+        i, v, t, dt = float(current_A), float(voltage_V), float(temperature_C), float(dt_s)
+        if inputs_ok(i, v, t, dt):
+            self._advance_row(s, i, v, t, dt)
+        return float(self._last[s])
+
+    def _advance_row(self, r: int, i: float, v: float, t: float, dt: float) -> None:
+        """`_advance` for one slot with Python floats: the same operations in the same order."""
+        g = self._f[r].tolist()
+        if self._period_s is not None:
+            i = i * (dt / self._period_s)
+        avg: list[float] = []
+        if self._averaged:
+            w = self._window
+            ring = self._ma_buf[r]
+            pos = int(g[self._pos])
+            for q, name in enumerate(self._averaged):
+                x = i if name == "current_avg_A" else v
+                g[self._sum0 + q] += x - float(ring[q, pos])
+                ring[q, pos] = x
+                hi, lo, mag = self._hi0 + q, self._lo0 + q, self._mag0 + q
+                g[hi], e = _two_sum_float(g[hi], x)
+                g[lo], f = _two_sum_float(g[lo], e)
+                g[mag] = g[mag] + abs(f)
+            pos += 1
+            if pos == w:
+                for q in range(len(self._averaged)):
+                    total = _block_sum_round_float(
+                        g[self._hi0 + q], g[self._lo0 + q], g[self._mag0 + q]
+                    )
+                    g[self._sum0 + q] = math.fsum(ring[q].tolist()) if total is None else total
+                for k in range(self._hi0, self._started):
+                    g[k] = 0.0
+                pos = 0
+            g[self._pos] = float(pos)
+            fill = min(g[self._fill] + 1.0, float(w))
+            g[self._fill] = fill
+            avg = [g[self._sum0 + q] / fill for q in range(len(self._averaged))]
+        n_s, depth = self._n_series, self._in_depth
+        if depth > 1:
+            g[n_s : depth * n_s] = g[: (depth - 1) * n_s]
+        for j, (name, lo, gain) in enumerate(
+            zip(self._inputs, self._xmin, self._gain, strict=True)
+        ):
+            if name == "current_A":
+                x = i
+            elif name == "voltage_V":
+                x = v
+            elif name == "temperature_C":
+                x = t
+            else:
+                x = avg[self._averaged.index(name)]
+            g[j] = (x - lo) * gain - 1.0
+        if depth > 1 and g[self._started] == 0.0:
+            first = g[:n_s]
+            for d in range(1, depth):
+                g[d * n_s : (d + 1) * n_s] = first
+        g[self._started] = 1.0
+        y = self._forward([g[c] for c in self._z_cols])
+        y0 = self._y0
+        if self._out_depth > 1:
+            g[y0 + 1 : self._sum0] = g[y0 : self._sum0 - 1]
+        g[y0] = y
+        self._f[r] = g
+        self._last[r] = (y + 1.0) * self._yscale + self._ymin
 
     def _push_averages(self, r, g, sources) -> list[np.ndarray]:
         """``MovingAverage.push`` of each source (m,) on rows ``r`` (their gathered state ``g``,

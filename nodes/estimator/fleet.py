@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 
 #: a rig without any message for this long [s] is forgotten (its plant is gone)
 DEFAULT_IDLE_TIMEOUT_S = 10.0
+#: a round of at most this many rows of one level is stepped row by row (`step_row`, bit for
+#: bit the batch): one numpy batch step costs ~0.3 ms however few its rows, a row ~20 us
+ROW_STEP_MAX = 8
 
 
 @dataclass(slots=True)
@@ -237,7 +240,6 @@ class FleetEstimator:
             if k == len(rounds):
                 rounds.append([])
             rounds[k].append((row, rig))
-        lo, hi = SOC_ESTIMATE_RANGE
         for batch in rounds:
             by_level: dict[str, list[tuple[Row, FleetRig]]] = {}
             for row, rig in batch:
@@ -252,6 +254,24 @@ class FleetEstimator:
                 by_level.setdefault(rig.level, []).append((row, rig))
             for level, items in by_level.items():
                 n = len(items)
+                stepper = self._steppers[level]
+                c.batches += 1
+                c.batch_rows += n
+                if n <= ROW_STEP_MAX:  # numpy's cost per call outweighs a few rows' work
+                    socs = [
+                        stepper.step_row(
+                            rig.slot,
+                            row.current_A,
+                            row.voltage_V,
+                            row.temperature_C,
+                            rig.sample_period_s
+                            if rig.last_time_s is None
+                            else row.time_s - rig.last_time_s,
+                        )
+                        for row, rig in items
+                    ]
+                    self._answer(items, socs, answers)
+                    continue
                 slots = np.fromiter((rig.slot for _, rig in items), dtype=np.intp, count=n)
                 cols = np.array(
                     [
@@ -267,24 +287,24 @@ class FleetEstimator:
                     ],
                     dtype=np.float64,
                 ).reshape(n, 4)
-                socs = self._steppers[level].step(
-                    slots, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3]
-                )
-                c.batches += 1
-                c.batch_rows += n
-                for (row, rig), soc in zip(items, socs.tolist(), strict=True):
-                    if not math.isfinite(soc):
-                        log.error(
-                            "rig %s: non-finite SOC at seq %d: not answered", rig.name, row.seq
-                        )
-                        continue
-                    if not lo <= soc <= hi:  # a diverged estimate must still be scored
-                        c.clipped += 1
-                        soc = min(max(soc, lo), hi)
-                    rig.last_seq, rig.last_time_s, rig.last_soc = row.seq, row.time_s, soc
-                    answers.append(Answer(row.key, row.seq, row.time_s, soc))
+                socs = stepper.step(slots, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3])
+                self._answer(items, socs.tolist(), answers)
         c.answered += len(answers)
         return answers
+
+    def _answer(self, items: list[tuple[Row, FleetRig]], socs: list[float], answers) -> None:
+        """Append the answers of stepped `items` (their estimates `socs`) to `answers`."""
+        lo, hi = SOC_ESTIMATE_RANGE
+        c = self.counters
+        for (row, rig), soc in zip(items, socs, strict=True):
+            if not math.isfinite(soc):
+                log.error("rig %s: non-finite SOC at seq %d: not answered", rig.name, row.seq)
+                continue
+            if not lo <= soc <= hi:  # a diverged estimate must still be scored
+                c.clipped += 1
+                soc = min(max(soc, lo), hi)
+            rig.last_seq, rig.last_time_s, rig.last_soc = row.seq, row.time_s, soc
+            answers.append(Answer(row.key, row.seq, row.time_s, soc))
 
     # --- shards ------------------------------------------------------------------------------
     def follow(self, key: str, seq: int, time_s: float, soc: float) -> None:

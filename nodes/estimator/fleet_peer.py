@@ -3,9 +3,10 @@
 A thin loop around `nodes.estimator.fleet` (see docs/fleet.md):
 
 - per-rig streams of every rig matching the pattern: run messages and measurements are decoded
-  on Zenoh's receiving thread; measurements queue for a stepping thread that takes everything
-  queued at once, steps it as one batch and publishes one estimate per measurement on that
-  rig's key (under load, batches grow by themselves);
+  on Zenoh's receiving thread. A measurement that finds the service idle is stepped and
+  answered right there (one row: `step_row`); one that arrives while a step is running queues,
+  and a stepping thread takes everything queued at once as one batch (under load, batches grow
+  by themselves). Either way one estimate per measurement is published on that rig's key;
 - batch streams of every matching gateway: one measurement batch -> one estimate batch, stepped
   as arrays;
 - shards: each holds the liveliness token ``soc-hil/@shards/<group>/<K>``; rigs (and gateways)
@@ -43,11 +44,6 @@ log = logging.getLogger(__name__)
 JOIN_GRACE_S = 1.0
 #: how often idle rigs are looked for [s]
 EXPIRE_EVERY_S = 1.0
-#: queued measurements are stepped as one batch when this many are queued ...
-BATCH_ROWS = 32
-#: ... or when the first queued one has waited this long [s]: one numpy batch step costs
-#: about 0.3 ms however few its rows, so a batch of one would cost that per measurement
-BATCH_WINDOW_S = 0.005
 
 
 def shard_prefix(group: str) -> str:
@@ -71,9 +67,9 @@ class FleetPeer:
         self.group = group
         self._lock = threading.Lock()  # the fleet's state
         self._cond = threading.Condition()
-        self._pending: list[Row] = []
-        self._first_s = 0.0  # when the first queued measurement arrived (monotonic)
-        self.batch_window_s = BATCH_WINDOW_S
+        self._pending: list[Row] = []  # measurements that came while a step was running
+        self._busy = False  # a step is running (on a receiving thread or the stepper)
+        self.inline_steps = 0  # measurements answered on the receiving thread
         self._run_decoder = Decoder(RunControl)
         self._meas_decoder = Decoder(Measurement)
         self._est_decoder = Decoder(Estimate)
@@ -170,13 +166,19 @@ class FleetPeer:
     def _on_measurement(self, rig: str, payload: bytes) -> None:
         row = Row(rig, *self._meas_decoder.decode_fields(payload))
         with self._cond:
-            self._pending.append(row)
-            n = len(self._pending)
-            if n == 1:
-                self._first_s = time.monotonic()
-                self._cond.notify()  # starts the stepper's window
-            elif n == BATCH_ROWS:
+            if self._busy or self._pending:  # behind what is queued: a rig's order holds
+                self._pending.append(row)
                 self._cond.notify()
+                return
+            self._busy = True
+        try:
+            self.inline_steps += 1
+            self._step([row])
+        finally:
+            with self._cond:
+                self._busy = False
+                if self._pending:
+                    self._cond.notify()
 
     def _on_estimate(self, rig: str, payload: bytes) -> None:
         e = self._est_decoder.decode(payload)
@@ -234,22 +236,20 @@ class FleetPeer:
                 gw.follow(e.slot, e.sample, e.time_s, e.soc)
 
     def _stepper(self, stop: StopFlag) -> None:
-        """Steps what queued up within the window (or BATCH_ROWS of it) as one batch, and
-        publishes one estimate per measurement, in order."""
+        """Steps everything queued while a step ran as one batch, and publishes one estimate
+        per measurement, in order."""
         while not stop.is_set():
             with self._cond:
-                if not self._pending:
+                if self._busy or not self._pending:
                     self._cond.wait(0.2)
-                if self._pending:  # gather what arrives within the window
-                    deadline = self._first_s + self.batch_window_s
-                    while len(self._pending) < BATCH_ROWS and not stop.is_set():
-                        left = deadline - time.monotonic()
-                        if left <= 0:
-                            break
-                        self._cond.wait(left)
+                    continue
                 rows, self._pending = self._pending, []
-            if rows:
+                self._busy = True
+            try:
                 self._step(rows)
+            finally:
+                with self._cond:
+                    self._busy = False
 
     def _step(self, rows: list[Row]) -> None:
         t0 = time.perf_counter_ns()
@@ -326,4 +326,5 @@ class FleetPeer:
             "gateway_rigs": sum(len(g) for g in self.fleet.gateways.values()),
             "handoffs_sent": self.handoffs_sent,
             "handoffs_received": self.handoffs_received,
+            "inline_steps": self.inline_steps,
         }
