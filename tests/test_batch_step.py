@@ -627,8 +627,13 @@ def test_errors_name_the_slot():
     for call in (batch.free, batch.soc, lambda x: batch.reset(x, 0.5)):
         with pytest.raises(ValueError, match=r"slot 2 is not in use"):
             call(2)
+    for other in (batch, make_batch("coulomb")):
+        with pytest.raises(ValueError, match=r"slot 9 is not in use"):
+            other.step_row(9, *cols)
     with pytest.raises(ValueError, match="slot must be an integer"):
         batch.soc(1.0)
+    with pytest.raises(ValueError, match="slot must be an integer"):
+        batch.step_row(1.0, *cols)
     with pytest.raises(ValueError, match="slots must be integers"):
         batch.step([0.0, 1.0], *cols)
     with pytest.raises(ValueError, match=r"current_A has shape \(3,\)"):

@@ -284,6 +284,10 @@ def test_one_estimator_serves_every_matching_rig_once_exactly_as_alone(tmp_path)
             client.close()
         out = _stop(est)
     assert "estimator done" in out, out
+    stats = json.loads(out.split("estimator done: ", 1)[1].split(" transport ", 1)[0])
+    # a measurement that found the service idle was answered on the receiving thread, the
+    # others (a tick's 20 arrive at once) queued and were stepped in batches
+    assert 0 < stats["inline_steps"] < 1200 and stats["answered"] == 1200, stats
 
 
 def test_a_fleet_estimator_shrugs_off_bad_payloads(tmp_path):

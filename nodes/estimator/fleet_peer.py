@@ -44,6 +44,10 @@ log = logging.getLogger(__name__)
 JOIN_GRACE_S = 1.0
 #: how often idle rigs are looked for [s]
 EXPIRE_EVERY_S = 1.0
+#: a measurement this soon after the previous one queues for the stepping thread [s], else
+#: (and when nothing is queued or running) it is answered on the receiving thread: dense
+#: streams are stepped in batches and keep Zenoh's thread free to receive
+INLINE_GAP_S = 0.0005
 
 
 def shard_prefix(group: str) -> str:
@@ -70,6 +74,7 @@ class FleetPeer:
         self._pending: list[Row] = []  # measurements that came while a step was running
         self._busy = False  # a step is running (on a receiving thread or the stepper)
         self.inline_steps = 0  # measurements answered on the receiving thread
+        self._last_arrival_s = 0.0  # when the last measurement came (monotonic)
         self._run_decoder = Decoder(RunControl)
         self._meas_decoder = Decoder(Measurement)
         self._est_decoder = Decoder(Estimate)
@@ -165,8 +170,13 @@ class FleetPeer:
 
     def _on_measurement(self, rig: str, payload: bytes) -> None:
         row = Row(rig, *self._meas_decoder.decode_fields(payload))
+        now = time.monotonic()
+        sparse = now - self._last_arrival_s > INLINE_GAP_S
+        self._last_arrival_s = now
         with self._cond:
-            if self._busy or self._pending:  # behind what is queued: a rig's order holds
+            # behind what is queued (a rig's order holds), or in a stream too dense to step
+            # on the receiving thread without holding up the next
+            if self._busy or self._pending or not sparse:
                 self._pending.append(row)
                 self._cond.notify()
                 return
