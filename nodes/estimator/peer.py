@@ -471,13 +471,16 @@ def serve(
     while not stop.wait(0.5):
         now = time.monotonic()
         gone = plant_gone_s[0]
-        # a grace time: a plant that ends normally drops its token right after the end, and a
-        # router restart drops every token for a moment
-        if gone is not None and now - gone > PLANT_GONE_GRACE_S:
-            plant_gone_s[0] = None
-            service.plant_lost(rig, "its plant left (liveliness token gone)")
-        for silent in service.silent_rigs(now):
-            service.plant_lost(silent, "its plant fell silent")
+        if gone is not None:
+            # a grace time: a plant that ends normally drops its token right after the end,
+            # and a router restart drops every token for a moment. While the token is gone it
+            # decides (as the evaluator's): a killed plant also falls silent, at the same time
+            if now - gone > PLANT_GONE_GRACE_S:
+                plant_gone_s[0] = None
+                service.plant_lost(rig, "its plant left (liveliness token gone)")
+        else:
+            for silent in service.silent_rigs(now):
+                service.plant_lost(silent, "its plant fell silent")
         if runs and service.runs_ended >= runs:
             break
 
