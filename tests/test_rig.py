@@ -286,6 +286,29 @@ def test_estimator_service_rehearsal_changes_no_answer_and_no_counter():
     assert (p.answered, p.resent, p.stale, p.last_seq) == (r.answered, r.resent, r.stale, 599)
 
 
+def test_state_store_writes_on_its_own_thread_and_flushes(tmp_path, caplog):
+    from nodes.estimator.peer import StateStore
+
+    store = StateStore(tmp_path / "state")
+    record = {"rig": "r", "run_id": "run1", "model_id": "m", "time_s": 1.0, "soc": 0.5}
+    for k in range(200):  # faster than any disk: only the newest of each rig must land
+        store.submit("r", {**record, "seq": k})
+    assert store.load("r")["seq"] == 199  # load waits for what is queued
+    store.submit("q", {**record, "seq": 7})
+    store.close()
+    assert json.loads((tmp_path / "state" / "q.json").read_text())["seq"] == 7
+    with pytest.raises(RuntimeError, match="closed"):
+        store.submit("q", record)
+    # a write that fails is logged, and the writer goes on
+    broken = StateStore(tmp_path / "broken")
+    (tmp_path / "broken").rmdir()
+    (tmp_path / "broken").write_text("not a directory")
+    broken.submit("r", {**record, "seq": 1})
+    assert broken.flush()
+    broken.close()
+    assert "storing the state failed" in caplog.text
+
+
 def test_estimator_state_is_per_rig():
     service = EstimatorService("coulomb")
     for rig, soc0 in (("a", 0.9), ("b", 0.3)):

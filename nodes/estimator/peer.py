@@ -9,7 +9,7 @@ or non-finite measurement is counted, logged (rate-limited) and skipped.
 
 A restarted estimator resumes a run in progress. It keeps each rig's state on disk
 (``--state-dir``, default ~/.local/state/soc-hil/estimator; one ``<rig>.json`` written
-atomically):
+atomically, by a thread of its own: the file I/O never delays an estimate):
 the run id, the last SOC and its sample, stored every second of run time (at most 50 times a
 second of wall time). The plant announces a run in progress again every second; when such an
 announcement names the run of the stored state, the estimator starts from the stored SOC (what a
@@ -101,23 +101,79 @@ STATE_FORMAT = "soc-hil-estimator-state"
 
 
 class StateStore:
-    """Per-rig estimator state on disk: ``DIR/<rig>.json``, replaced atomically."""
+    """Per-rig estimator state on disk: ``DIR/<rig>.json``, replaced atomically.
+
+    `submit` hands a state to a writer thread, which saves the newest one of each rig: the
+    file I/O (~0.2-1 ms) stays off the thread that answers measurements. `close` (or `flush`)
+    waits until everything submitted is on disk."""
 
     def __init__(self, directory: Path) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._cond = threading.Condition()
+        self._queued: dict[str, dict] = {}
+        self._writing = False
+        self._closed = False
+        self._writer: threading.Thread | None = None
 
     def path(self, rig: str) -> Path:
         return self.dir / f"{rig}.json"
 
     def save(self, rig: str, state: dict) -> None:
+        """Write `state` now (OSError on failure)."""
         path = self.path(rig)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps({"format": STATE_FORMAT, **state}))
         os.replace(tmp, path)
 
+    def submit(self, rig: str, state: dict) -> None:
+        """Queue `state` for the writer thread (a newer one of the same rig replaces it)."""
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("state store is closed")
+            self._queued[rig] = state
+            if self._writer is None:
+                self._writer = threading.Thread(
+                    target=self._write_queued, name="estimator-state", daemon=True
+                )
+                self._writer.start()
+            self._cond.notify_all()
+
+    def _write_queued(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queued and not self._closed:
+                    self._cond.wait()
+                if not self._queued:
+                    return
+                queued, self._queued = self._queued, {}
+                self._writing = True
+            for rig, state in queued.items():
+                try:
+                    self.save(rig, state)
+                except OSError as exc:
+                    log.warning("rig %s: storing the state failed: %s", rig, exc)
+            with self._cond:
+                self._writing = False
+                self._cond.notify_all()
+
+    def flush(self, timeout_s: float = 5.0) -> bool:
+        """Wait until everything submitted is written; False after `timeout_s`."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._queued and not self._writing, timeout_s)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is queued, then end the writer thread."""
+        self.flush(timeout_s)
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if self._writer is not None:
+            self._writer.join(timeout_s)
+
     def load(self, rig: str) -> dict | None:
         """The stored state of ``rig``, or None (none, or unreadable: logged)."""
+        self.flush()  # a state still queued is the newest
         path = self.path(rig)
         try:
             d = json.loads(path.read_text())
@@ -263,21 +319,18 @@ class EstimatorService:
         soc = getattr(state.estimator, "_soc", None)
         if soc is None or not (math.isfinite(soc) and 0.0 <= soc <= 1.0):
             return  # nothing a BMS could start from
-        try:
-            self._store.save(
-                rig,
-                {
-                    "rig": rig,
-                    "run_id": state.run_id,
-                    "model_id": state.estimator.model_id,
-                    "seq": state.last_seq,
-                    "time_s": t,
-                    "soc": soc,
-                    "stored_unix_s": time.time(),
-                },
-            )
-        except OSError as exc:
-            log.warning("rig %s: storing the state failed: %s", rig, exc)
+        self._store.submit(
+            rig,
+            {
+                "rig": rig,
+                "run_id": state.run_id,
+                "model_id": state.estimator.model_id,
+                "seq": state.last_seq,
+                "time_s": t,
+                "soc": soc,
+                "stored_unix_s": time.time(),
+            },
+        )
 
     def plant_lost(self, rig: str, why: str) -> None:
         """End the rig's run: its plant is gone (liveliness, or silence)."""
@@ -565,6 +618,15 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:  # unknown name, bad or missing artifact
         raise UserError(f"bad --model {args.model!r}: {exc}") from None
     stop = StopFlag().install()
+    try:
+        _serve_one(args, service, stop)
+    finally:
+        if store is not None:  # the transport is closed: nothing submits any more
+            store.close()
+    return 0
+
+
+def _serve_one(args: argparse.Namespace, service: EstimatorService, stop: StopFlag) -> None:
     with CpuLatencyQos(args.low_latency), open_transport(args, role="estimator") as transport:
         log.info("estimator %s on rig %s over %s", service.model_id, transport.rig, transport.name)
         serve(
@@ -591,4 +653,3 @@ def run(args: argparse.Namespace) -> int:
         log.info(
             "estimator done: %s transport %s", json.dumps(stats), json.dumps(transport.stats())
         )
-    return 0
