@@ -135,7 +135,8 @@ def test_rehearse_returns_the_next_step_and_changes_nothing(datasets, spec):
     assert rehearsed.rehearse(float("nan"), 50.0, 25.0, 0.1) == want
 
 
-def test_rehearse_before_reset_is_an_error():
-    est = make_estimator("layout2")
+@pytest.mark.parametrize("spec", ["coulomb", "ekf", "layout2"])
+def test_rehearse_before_reset_is_an_error(spec):
+    est = make_estimator(spec)
     with pytest.raises(RuntimeError, match="reset"):
         est.rehearse(1.0, 50.0, 25.0, 0.1)

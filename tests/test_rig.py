@@ -284,6 +284,8 @@ def test_estimator_service_rehearsal_changes_no_answer_and_no_counter():
         assert (a.seq, a.soc) == (b.seq, b.soc)
     p, r = plain.rigs["rig"], rehearsed.rigs["rig"]
     assert (p.answered, p.resent, p.stale, p.last_seq) == (r.answered, r.resent, r.stale, 599)
+    _start(rehearsed, run_id="r2")  # a new run: nothing of the last one is replayed
+    assert r.last_payload is None
 
 
 def test_state_store_writes_on_its_own_thread_and_flushes(tmp_path, caplog):
@@ -297,8 +299,9 @@ def test_state_store_writes_on_its_own_thread_and_flushes(tmp_path, caplog):
     store.submit("q", {**record, "seq": 7})
     store.close()
     assert json.loads((tmp_path / "state" / "q.json").read_text())["seq"] == 7
-    with pytest.raises(RuntimeError, match="closed"):
-        store.submit("q", record)
+    store.submit("q", {**record, "seq": 8})  # after close: logged and dropped
+    assert "state store closed" in caplog.text
+    assert json.loads((tmp_path / "state" / "q.json").read_text())["seq"] == 7
     # a write that fails is logged, and the writer goes on
     broken = StateStore(tmp_path / "broken")
     (tmp_path / "broken").rmdir()

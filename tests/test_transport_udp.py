@@ -340,3 +340,37 @@ def test_rehearsal_runs_between_periodic_datagrams_and_may_fail(udp_transports, 
     assert wait_until(lambda: len(arrivals) == n + 30)
     time.sleep(0.1)
     assert c.rehearsals <= count + 1  # at most the one due when the burst began
+
+
+def test_a_rehearsal_keeps_the_run_stream_first(udp_transports):
+    """A run message and a measurement that both arrive during a rehearsal are delivered run
+    first, as any two datagrams read in one round."""
+    estimator = udp_transports("estimator")
+    got: list[object] = []
+    during, go = threading.Event(), threading.Event()
+    calls = [0]
+
+    def rehearse() -> None:
+        calls[0] += 1
+        if calls[0] == 2:
+            during.set()
+            go.wait(2.0)
+
+    decoder = Decoder(Measurement)
+    estimator.subscribe("run", lambda p: got.append("run"))
+    estimator.subscribe(
+        "measurement", lambda p: got.append(decoder.decode(p).seq), rehearse=rehearse
+    )
+    m, r = estimator.bound_address("measurement"), estimator.bound_address("run")
+    k = 0
+    while not during.is_set() and k < 40:  # periodic samples until the second rehearsal runs
+        send_raw(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)), m)
+        k += 1
+        during.wait(0.05)
+    assert during.is_set()
+    send_raw(encode(RunControl(0, "start", "r", "test_a", 3, 0.1, 0.9)), r)
+    send_raw(encode(Measurement(99, 9.9, 1.0, 48.0, 25.0)), m)
+    time.sleep(0.05)  # both queued in their sockets while the rehearsal runs
+    go.set()
+    assert wait_until(lambda: 99 in got)
+    assert got[-2:] == ["run", 99], got

@@ -272,6 +272,8 @@ class EkfEstimator:
         self, current_A: float, voltage_V: float, temperature_C: float, dt_s: float
     ) -> float:
         """``step`` with the state left as it was (``Estimator`` docstring)."""
+        if self._soc is None:
+            raise RuntimeError("call reset(initial_soc) before rehearse()")
         state = self._soc, self._vrc, self._p11, self._p12, self._p22
         try:
             return self.step(current_A, voltage_V, temperature_C, dt_s)

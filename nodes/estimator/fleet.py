@@ -10,8 +10,9 @@ is what shards split on: the rig name, or the gateway's (a gateway's rigs stay t
   estimates another shard publishes (``follow``), so that it can take the rig over from the last
   one. A run end, or ``idle_timeout_s`` without a message, frees the record and its slot.
 - `step` answers a tick's measurements: resends (the same ``seq`` as the rig's last) from the
-  cache, older ones dropped, the rest stepped together as arrays, one `BatchStepper.step` call
-  per level per round (a rig with two samples in one tick is stepped in two rounds, in order).
+  cache, older ones dropped, the rest stepped together, per level per round, in one
+  `BatchStepper.step` call (rounds of at most `ROW_STEP_MAX` rows: `step_row` for each), a rig
+  with two samples in one tick in two rounds, in order.
   The results are bit-identical to stepping each rig alone (`nodes.estimator.batch`).
 """
 
@@ -69,7 +70,7 @@ class FleetCounters:
     expired: int = 0  #: rigs forgotten after the idle timeout
     taken: int = 0  #: rigs taken over from another shard
     released: int = 0  #: rigs handed to another shard
-    batches: int = 0  #: stepper calls
+    batches: int = 0  #: rounds stepped (one stepper call, or its rows one by one)
     batch_rows: int = 0  #: rows stepped in them
 
     def as_dict(self) -> dict[str, int]:

@@ -3,10 +3,11 @@
 A thin loop around `nodes.estimator.fleet` (see docs/fleet.md):
 
 - per-rig streams of every rig matching the pattern: run messages and measurements are decoded
-  on Zenoh's receiving thread. A measurement that finds the service idle is stepped and
-  answered right there (one row: `step_row`); one that arrives while a step is running queues,
-  and a stepping thread takes everything queued at once as one batch (under load, batches grow
-  by themselves). Either way one estimate per measurement is published on that rig's key;
+  on Zenoh's receiving thread. A measurement that finds the service idle and comes more than
+  `INLINE_GAP_S` after the previous one is stepped and answered right there (one row:
+  `step_row`); the others (a step running, a dense stream, the fleet's state held) queue, and
+  a stepping thread takes everything queued at once as one batch (under load, batches grow by
+  themselves). Either way one estimate per measurement is published on that rig's key;
 - batch streams of every matching gateway: one measurement batch -> one estimate batch, stepped
   as arrays;
 - shards: each holds the liveliness token ``soc-hil/@shards/<group>/<K>``; rigs (and gateways)
@@ -176,14 +177,16 @@ class FleetPeer:
         with self._cond:
             # behind what is queued (a rig's order holds), or in a stream too dense to step
             # on the receiving thread without holding up the next
-            if self._busy or self._pending or not sparse:
+            # ... or the fleet's state is held (a gateway's batch, a shard change): Zenoh's
+            # thread never waits for it
+            if self._busy or self._pending or not sparse or not self._lock.acquire(False):
                 self._pending.append(row)
                 self._cond.notify()
                 return
             self._busy = True
         try:
             self.inline_steps += 1
-            self._step([row])
+            self._step([row], locked=True)
         finally:
             with self._cond:
                 self._busy = False
@@ -257,14 +260,22 @@ class FleetPeer:
                 self._busy = True
             try:
                 self._step(rows)
+            except Exception:  # a bug: logged, and the stepper goes on with the next rows
+                log.exception("stepping %d measurements failed", len(rows))
             finally:
                 with self._cond:
                     self._busy = False
 
-    def _step(self, rows: list[Row]) -> None:
+    def _step(self, rows: list[Row], locked: bool = False) -> None:
+        """Step `rows` and publish their answers; `locked`: the caller holds the fleet's lock
+        (released here)."""
         t0 = time.perf_counter_ns()
-        with self._lock:
+        if not locked:
+            self._lock.acquire()
+        try:
             answers = self.fleet.step(rows)
+        finally:
+            self._lock.release()
         per_row_us = (time.perf_counter_ns() - t0) / 1000.0 / len(rows)
         model = self._model
         for a in answers:

@@ -127,10 +127,12 @@ class StateStore:
         os.replace(tmp, path)
 
     def submit(self, rig: str, state: dict) -> None:
-        """Queue `state` for the writer thread (a newer one of the same rig replaces it)."""
+        """Queue `state` for the writer thread (a newer one of the same rig replaces it); after
+        `close`, logged and dropped."""
         with self._cond:
             if self._closed:
-                raise RuntimeError("state store is closed")
+                log.warning("rig %s: state store closed: state not stored", rig)
+                return
             self._queued[rig] = state
             if self._writer is None:
                 self._writer = threading.Thread(
@@ -148,14 +150,18 @@ class StateStore:
                     return
                 queued, self._queued = self._queued, {}
                 self._writing = True
-            for rig, state in queued.items():
-                try:
-                    self.save(rig, state)
-                except OSError as exc:
-                    log.warning("rig %s: storing the state failed: %s", rig, exc)
-            with self._cond:
-                self._writing = False
-                self._cond.notify_all()
+            try:
+                for rig, state in queued.items():
+                    try:
+                        self.save(rig, state)
+                    except OSError as exc:
+                        log.warning("rig %s: storing the state failed: %s", rig, exc)
+                    except Exception:  # a bug: logged, and the writer goes on
+                        log.exception("rig %s: storing the state failed", rig)
+            finally:
+                with self._cond:
+                    self._writing = False
+                    self._cond.notify_all()
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         """Wait until everything submitted is written; False after `timeout_s`."""
@@ -277,6 +283,7 @@ class EstimatorService:
                 state.estimator.reset(check_initial_soc(soc0))
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
                 state.last_seq = state.last_time_s = state.last_reply = None
+                state.last_payload = None
                 state.stored_time_s = None
                 state.last_seen_s = time.monotonic()
                 if resume:

@@ -292,9 +292,11 @@ class _ReceiverLoop:
                     due = entry.rehearsal.due_s
                     if due is not None and due <= now:
                         entry.rehearsal.run()
-                        # the receive path too: on an empty socket, recvfrom fails at once
-                        # (EAGAIN), and the syscall's path is warm for the datagram to come
-                        self._receive(entry)
+                        # the receive path too: a peek fails at once on an empty socket
+                        # (EAGAIN) and consumes nothing otherwise (the next round reads what
+                        # came, in stream priority order); the syscall's path is then warm
+                        with contextlib.suppress(OSError):
+                            entry.sock.recv(1, socket.MSG_PEEK)
                 continue
             ready = []
             for fd, _ in events:
