@@ -443,6 +443,22 @@ class NarxBatch(_Slots):
             self._advance(s_ok, i, v, t, dt)
         return self._last[s]
 
+    def _write_inputs(self, g, i, v, t, avg) -> None:
+        """The scaled inputs of sample t into ``g[:n_series]``: Python floats (`step_row`) or
+        (m,) columns (`step`), the same operations either way."""
+        for j, (name, lo, gain) in enumerate(
+            zip(self._inputs, self._xmin, self._gain, strict=True)
+        ):
+            if name == "current_A":
+                x = i
+            elif name == "voltage_V":
+                x = v
+            elif name == "temperature_C":
+                x = t
+            else:
+                x = avg[self._averaged.index(name)]
+            g[j] = (x - lo) * gain - 1.0
+
     def step_row(self, slot: int, current_A, voltage_V, temperature_C, dt_s) -> float:
         s = self._slot(slot)
         i, v, t, dt = float(current_A), float(voltage_V), float(temperature_C), float(dt_s)
@@ -485,18 +501,7 @@ class NarxBatch(_Slots):
         n_s, depth = self._n_series, self._in_depth
         if depth > 1:
             g[n_s : depth * n_s] = g[: (depth - 1) * n_s]
-        for j, (name, lo, gain) in enumerate(
-            zip(self._inputs, self._xmin, self._gain, strict=True)
-        ):
-            if name == "current_A":
-                x = i
-            elif name == "voltage_V":
-                x = v
-            elif name == "temperature_C":
-                x = t
-            else:
-                x = avg[self._averaged.index(name)]
-            g[j] = (x - lo) * gain - 1.0
+        self._write_inputs(g, i, v, t, avg)
         if depth > 1 and g[self._started] == 0.0:
             first = g[:n_s]
             for d in range(1, depth):
@@ -553,6 +558,7 @@ class NarxBatch(_Slots):
         g = np.take(self._f, r, axis=0).T.copy()  # (K, m)
         if self._period_s is not None:  # the same arithmetic as NarxEstimator.step
             i = i * (dt / self._period_s)
+        avg: list[np.ndarray] = []
         if self._averaged:
             avg = self._push_averages(
                 r, g, [i if s == "current_avg_A" else v for s in self._averaged]
@@ -560,18 +566,7 @@ class NarxBatch(_Slots):
         n_s, depth = self._n_series, self._in_depth
         if depth > 1:  # the delay line moves by one sample
             g[n_s : depth * n_s] = g[: (depth - 1) * n_s].copy()
-        for j, (name, lo, gain) in enumerate(
-            zip(self._inputs, self._xmin, self._gain, strict=True)
-        ):
-            if name == "current_A":
-                x = i
-            elif name == "voltage_V":
-                x = v
-            elif name == "temperature_C":
-                x = t
-            else:
-                x = avg[self._averaged.index(name)]
-            g[j] = (x - lo) * gain - 1.0
+        self._write_inputs(g, i, v, t, avg)
         if depth > 1:
             fresh = np.flatnonzero(g[self._started] == 0.0)
             if fresh.size:  # a delayed input before the first sample takes its value

@@ -258,38 +258,30 @@ class FleetEstimator:
                 stepper = self._steppers[level]
                 c.batches += 1
                 c.batch_rows += n
+                # current, voltage, temperature, and the step since the rig's last sample
+                inputs = [
+                    (
+                        row.current_A,
+                        row.voltage_V,
+                        row.temperature_C,
+                        rig.sample_period_s
+                        if rig.last_time_s is None
+                        else row.time_s - rig.last_time_s,
+                    )
+                    for row, rig in items
+                ]
                 if n <= ROW_STEP_MAX:  # numpy's cost per call outweighs a few rows' work
                     socs = [
-                        stepper.step_row(
-                            rig.slot,
-                            row.current_A,
-                            row.voltage_V,
-                            row.temperature_C,
-                            rig.sample_period_s
-                            if rig.last_time_s is None
-                            else row.time_s - rig.last_time_s,
-                        )
-                        for row, rig in items
+                        stepper.step_row(rig.slot, *x)
+                        for (_, rig), x in zip(items, inputs, strict=True)
                     ]
-                    self._answer(items, socs, answers)
-                    continue
-                slots = np.fromiter((rig.slot for _, rig in items), dtype=np.intp, count=n)
-                cols = np.array(
-                    [
-                        (
-                            row.current_A,
-                            row.voltage_V,
-                            row.temperature_C,
-                            rig.sample_period_s
-                            if rig.last_time_s is None
-                            else row.time_s - rig.last_time_s,
-                        )
-                        for row, rig in items
-                    ],
-                    dtype=np.float64,
-                ).reshape(n, 4)
-                socs = stepper.step(slots, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3])
-                self._answer(items, socs.tolist(), answers)
+                else:
+                    slots = np.fromiter((rig.slot for _, rig in items), dtype=np.intp, count=n)
+                    cols = np.array(inputs, dtype=np.float64).reshape(n, 4)
+                    socs = stepper.step(
+                        slots, cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3]
+                    ).tolist()
+                self._answer(items, socs, answers)
         c.answered += len(answers)
         return answers
 
