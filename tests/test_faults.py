@@ -198,6 +198,11 @@ def test_a_killed_plant_aborts_the_run_and_nobody_hangs(peers, dataset_dir, tmp_
         assert row["aborted"] is True
     reason = "liveliness" if transport == "zenoh" else "silent"
     assert reason in hil["abort_reason"]
+    # the estimator ends its side of the run by the same rule: while the token is gone, only
+    # the token decides (its silence timer fires at the same moment)
+    est_log = est.log_path.read_text(errors="replace")
+    assert f"ended: its plant {'left' if transport == 'zenoh' else 'fell silent'}" in est_log
+    assert ("fell silent" in est_log) == (transport == "udp"), est_log[-2000:]
     assert 100 < hil["received"] < 18000 and hil["identical_to_sim"] is False
     assert noticed_s < 15
 
