@@ -149,7 +149,8 @@ class Delivery:
             c.oversized += 1
             self._limiter.warning(
                 f"{self.stream}:oversized",
-                "%s: dropped a payload of %d bytes (max %d)",
+                # a UDP receiver reads one byte past the limit: the size is a lower bound
+                "%s: dropped a payload of at least %d bytes (max %d)",
                 self.stream,
                 len(payload),
                 self._max_bytes,
