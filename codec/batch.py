@@ -9,15 +9,16 @@ with ``np.frombuffer`` (no per-row work). Unlike ``codec.messages`` this module 
 Validation follows ``codec.messages`` (a ``DecodeError`` names the bad field and value;
 numbers finite and inside the per-rig ranges; strings printable ASCII ≤ ``MAX_STR_LEN``; rig
 names single key chunks; unknown keys ignored; ``v`` must be 1), with one difference: a bad
-*row value* (a non-finite current, a voltage out of range, ...) does not reject the message.
-The message's ``valid`` mask (n,) marks the rows whose values pass the per-rig rules and
+*row value* (a non-finite current, a voltage out of range, ...) does not reject the message,
+nor does a slot on more than one row (all its rows are invalid: which one is right cannot be
+told). The message's ``valid`` mask (n,) marks the rows whose values pass the per-rig rules and
 ``n_invalid`` counts the others, so that a receiver answers the good rows. Structural faults
 raise ``DecodeError``: bad msgpack, wrong ``v`` or ``type``, a missing or mistyped field, a
 column that is not a ``bin``, whose byte length is not a multiple of its item size or whose
-row count differs from ``slot``'s, a slot on two rows, a bad ``starts`` or ``ends`` entry, and
-the size limits (:data:`MAX_BATCH_BYTES`, :data:`MAX_BATCH_ROWS`). ``encode_batch`` checks the
-same structure (so a peer never sends what its partner rejects) and writes row values as given,
-bit for bit, valid or not.
+row count differs from ``slot``'s, a bad ``starts`` or ``ends`` entry, and the size limits
+(:data:`MAX_BATCH_BYTES`, :data:`MAX_BATCH_ROWS`). ``encode_batch`` checks the same structure,
+refuses a slot on two rows (a peer never sends what its partner drops) and writes row values as
+given, bit for bit, valid or not.
 """
 
 from __future__ import annotations
@@ -259,20 +260,24 @@ def _column(name: str, value: Any, dtype: np.dtype) -> np.ndarray:
     return arr.astype(dtype)
 
 
-def _check_distinct_slots(slot: np.ndarray) -> None:
+def _distinct_slots(slot: np.ndarray) -> np.ndarray:
+    """(n,) bool: the rows whose slot appears on no other row (which of two rows of one slot
+    is right cannot be told: both are invalid)."""
     n = slot.size
     if n < 2:
-        return
+        return np.ones(n, dtype=bool)
     top = int(slot.max())
     if top < _DENSE_SLOTS_PER_ROW * n + 1024:
-        counts = np.bincount(slot, minlength=0)
-        if counts.max() > 1:
-            raise DecodeError(f"bad `slot`: {int(counts.argmax())} appears on more than one row")
-        return
-    s = np.sort(slot)
-    same = s[1:] == s[:-1]
-    if same.any():
-        raise DecodeError(f"bad `slot`: {int(s[int(same.argmax())])} appears on more than one row")
+        counts = np.bincount(slot)
+        if counts.max() <= 1:
+            return np.ones(n, dtype=bool)
+        return counts[slot] == 1
+    _, inverse, counts = np.unique(slot, return_inverse=True, return_counts=True)
+    return counts[inverse] == 1
+
+
+def _set_repeated(msg, distinct: np.ndarray) -> None:
+    object.__setattr__(msg, "n_repeated", int(distinct.size - np.count_nonzero(distinct)))
 
 
 def _in_range(x: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
@@ -335,11 +340,13 @@ class MeasurementBatch:
     ends: tuple[int, ...] = ()
     valid: np.ndarray = field(init=False, repr=False)
     n_invalid: int = field(init=False)
+    n_repeated: int = field(init=False, repr=False)  # rows whose slot is on another row too
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seq", _uint64("seq", self.seq))
         _columns(self, _MEASUREMENT_COLUMNS)
-        _check_distinct_slots(self.slot)
+        distinct = _distinct_slots(self.slot)
+        _set_repeated(self, distinct)
         starts = tuple(self.starts)
         if len(starts) > MAX_BATCH_ROWS:
             raise DecodeError(f"bad `starts`: {len(starts)} entries exceed {MAX_BATCH_ROWS}")
@@ -354,7 +361,8 @@ class MeasurementBatch:
         object.__setattr__(self, "ends", _check_ends(self.ends))
         _set_valid(
             self,
-            _in_range(self.time_s, TIME_RANGE_S)
+            distinct
+            & _in_range(self.time_s, TIME_RANGE_S)
             & _in_range(self.current_A, CURRENT_RANGE_A)
             & _in_range(self.voltage_V, VOLTAGE_RANGE_V)
             & _in_range(self.temperature_C, TEMPERATURE_RANGE_C),
@@ -403,6 +411,7 @@ class EstimateBatch:
     dropped: int = 0
     valid: np.ndarray = field(init=False, repr=False)
     n_invalid: int = field(init=False)
+    n_repeated: int = field(init=False, repr=False)  # rows whose slot is on another row too
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seq", _uint64("seq", self.seq))
@@ -410,9 +419,13 @@ class EstimateBatch:
         object.__setattr__(self, "compute_us", _check_compute("compute_us", self.compute_us))
         object.__setattr__(self, "dropped", _uint64("dropped", self.dropped))
         _columns(self, _ESTIMATE_COLUMNS)
-        _check_distinct_slots(self.slot)
+        distinct = _distinct_slots(self.slot)
+        _set_repeated(self, distinct)
         _set_valid(
-            self, _in_range(self.time_s, TIME_RANGE_S) & _in_range(self.soc, SOC_ESTIMATE_RANGE)
+            self,
+            distinct
+            & _in_range(self.time_s, TIME_RANGE_S)
+            & _in_range(self.soc, SOC_ESTIMATE_RANGE),
         )
 
     def __len__(self) -> int:
@@ -429,7 +442,11 @@ def _start_map(st: BatchStart) -> dict[str, Any]:
 def encode_batch(msg: MeasurementBatch | EstimateBatch) -> bytes:
     """msgpack bytes of a batch message (the key order of docs/fleet.md's tables; ``starts``
     and ``ends`` only when not empty). ``DecodeError`` if it would exceed
-    :data:`MAX_BATCH_BYTES` (the structure was checked when ``msg`` was built)."""
+    :data:`MAX_BATCH_BYTES`, or if a slot is on more than one row (the rest of the structure
+    was checked when ``msg`` was built)."""
+    if getattr(msg, "n_repeated", 0):
+        slots, counts = np.unique(msg.slot, return_counts=True)
+        raise DecodeError(f"bad `slot`: {int(slots[counts > 1][0])} appears on more than one row")
     if isinstance(msg, MeasurementBatch):
         d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE, "seq": msg.seq}
         if msg.starts:

@@ -47,7 +47,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -182,8 +182,9 @@ class Fleet:
     def start(self, i: int) -> RunControl:
         return self.control(i, "start")
 
-    def batch_starts(self) -> tuple:
-        """Every rig's run start as a ``starts`` entry (slot i = rig i)."""
+    def batch_starts(self, slots: Iterable[int] | None = None) -> tuple:
+        """The run starts of rigs `slots` (default: every rig) as ``starts`` entries (slot i =
+        rig i)."""
         from codec.batch import BatchStart
 
         return tuple(
@@ -196,13 +197,14 @@ class Fleet:
                 sample_period_s=self.period_s,
                 initial_soc=float(self.initial_soc[i]),
             )
-            for i in range(self.n)
+            for i in (range(self.n) if slots is None else sorted(slots))
         )
 
-    def batch_payload(self, k: int) -> bytes:
+    def batch_payload(self, k: int, restart: Iterable[int] = ()) -> bytes:
         """The ``measurement_batch`` of tick k (docs/fleet.md): every rig's sample k, slot i =
         rig i, message seq k + 1 (0 is the introduction's); every rig's end in the last
-        tick's."""
+        tick's; the run starts of the rigs in `restart` again (rigs the estimator did not
+        know: it restarted, or they idled out)."""
         from codec.batch import MeasurementBatch, encode_batch
 
         n = self.n
@@ -216,6 +218,7 @@ class Fleet:
                 current_A=cur,
                 voltage_V=vol,
                 temperature_C=tem,
+                starts=self.batch_starts(restart) if restart else (),
                 ends=tuple(range(n)) if k == self.samples - 1 else (),
             )
         )
@@ -324,6 +327,8 @@ class _Record:
         self.skipped = 0  # samples not sent: the client was more than the deadline behind
         self.introduced = threading.Event()  # batched: the starts message was answered
         self.introduce_s: float | None = None  # batched: its round trip [s]
+        self.unanswered_slots: set[int] = set()  # batched: rows the estimator dropped
+        self.restarts = 0  # batched: run starts sent again for them
         self.models: dict[str, int] = {}
         self.lock = threading.Lock()
 
@@ -465,6 +470,12 @@ def run_fleet(
                 rec.dropped += msg.dropped
                 rec.unexpected += msg.n_invalid
                 rec.rows(msg.slot[msg.valid], msg.sample[msg.valid], now, msg.model)
+                if msg.dropped:  # e.g. an estimator restarted: announce those rigs again
+                    missing = np.ones(fleet.n, dtype=bool)
+                    slot = msg.slot[msg.slot < fleet.n]
+                    missing[slot.astype(np.intp)] = False
+                    with rec.lock:
+                        rec.unanswered_slots.update(np.flatnonzero(missing).tolist())
 
             entities.append(
                 session.declare_subscriber(
@@ -639,7 +650,10 @@ def _send_batched(fleet: Fleet, pub, rec: _Record, stop: StopFlag, show, late_s:
         if 0 < k < fleet.samples - 1 and time.perf_counter() - (t0 + k * period) > late_s:
             rec.skipped += n
             continue
-        payload = fleet.batch_payload(k)
+        with rec.lock:
+            restart, rec.unanswered_slots = rec.unanswered_slots, set()
+        rec.restarts += len(restart)
+        payload = fleet.batch_payload(k, restart)
         delay = t0 + k * period - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
@@ -697,6 +711,7 @@ def summarize(
         "duplicates": rec.duplicates,
         "unexpected": rec.unexpected,
         "dropped_by_estimator": rec.dropped if cfg.batched else None,
+        "starts_resent": rec.restarts if cfg.batched else None,
         "rigs_all_answered": rigs_complete,
         "latency_ms": _ms(percentiles(latency_s[received])),
         # the run starts (the rigs' state created) and any backlog they leave are over

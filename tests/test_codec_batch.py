@@ -317,8 +317,6 @@ MEASUREMENT_FAULTS = [
     ("slot", b"\x00" * 7, r"bad `slot`: 7 bytes is not a multiple of 4"),
     ("sample", b"\x00" * 8, r"bad `sample`: 1 rows, `slot` has 2"),
     ("temperature_C", b"\x00" * 24, r"bad `temperature_C`: 3 rows, `slot` has 2"),
-    ("slot", struct.pack("<2I", 6, 6), r"bad `slot`: 6 appears on more than one row"),
-    ("slot", struct.pack("<2I", 2**32 - 1, 2**32 - 1), r"bad `slot`: 4294967295 appears"),
 ]
 
 
@@ -345,7 +343,6 @@ ESTIMATE_FAULTS = [
     ("dropped", _DROP, r"missing field `dropped`"),
     ("soc", b"\x00" * 9, r"bad `soc`: 9 bytes"),
     ("soc", b"\x00" * 8, r"bad `soc`: 1 rows, `slot` has 2"),
-    ("slot", struct.pack("<2I", 1, 1), r"bad `slot`: 1 appears on more than one row"),
 ]
 
 
@@ -378,9 +375,25 @@ def test_a_payload_that_is_no_map_is_a_decode_error(payload, match):
             decode(payload)
 
 
+@pytest.mark.parametrize(
+    "slots", [[6, 3, 6, 1], [2**32 - 1, 3, 2**32 - 1, 1]], ids=["dense", "sparse"]
+)
+def test_a_slot_on_two_rows_invalidates_those_rows_only(slots):
+    for build, decode in (
+        (measurement_batch, decode_measurement_batch),
+        (estimate_batch, decode_estimate_batch),
+    ):
+        d = _wire(build(4))
+        d["slot"] = struct.pack("<4I", *slots)
+        msg = decode(msgpack.packb(d))
+        assert msg.valid.tolist() == [False, True, False, True]
+        assert msg.n_invalid == 2 and msg.n_repeated == 2
+        # a sender never writes it
+        with pytest.raises(DecodeError, match=rf"bad `slot`: {slots[0]} appears on more than one"):
+            encode_batch(msg)
+
+
 def test_building_a_message_checks_the_same_structure():
-    with pytest.raises(DecodeError, match=r"bad `slot`: 5 appears on more than one row"):
-        measurement_batch(2, slot=[5, 5])
     with pytest.raises(DecodeError, match=r"bad `slot`: -1 outside"):
         measurement_batch(2, slot=[-1, 5])
     with pytest.raises(DecodeError, match=r"bad `slot`: 4294967296 outside"):

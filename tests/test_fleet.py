@@ -8,6 +8,7 @@ import importlib.util
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -241,3 +242,39 @@ def test_bench_fleet_reports_both_peers_and_the_batched_run(tmp_path):
 def test_bad_bench_fleet_arguments_name_the_value(argv, message, capsys):
     assert cli.main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+@needs_fleet_estimator
+@pytest.mark.timeout(120)
+def test_a_gateway_announces_its_rigs_again_to_a_restarted_estimator(tmp_path):
+    """The estimator killed with -9 mid-run and started again: it knows none of the gateway's
+    rigs, drops their rows, and the gateway sends their run starts again: served from then on."""
+    import threading
+
+    ep = _endpoint()
+    args = ["--rig", "fleet-*", "--no-state", "--model", "coulomb", *ZENOH, "--listen", ep]
+    verbose = [sys.executable, "-m", "nodes.cli", "-v", "estimator"]  # its summary in its log
+    first = Peer("estimator", args, log_dir=tmp_path / "first", program=verbose)
+    first.wait_ready(60)
+    result: dict = {}
+    cfg = FleetConfig(rigs=30, duration_s=14.0, seed=4, traces=2, batched=True, connect=(ep,))
+    client = threading.Thread(target=lambda: result.update(run_fleet(cfg, progress=None)))
+    client.start()
+    second = None
+    try:
+        time.sleep(3.0)
+        first.proc.kill()
+        first.proc.wait()
+        second = Peer("estimator", args, log_dir=tmp_path / "second", program=verbose)
+        second.wait_ready(60)
+        client.join(60)
+    finally:
+        if second is not None:
+            second.stop()
+        first.stop()
+    assert result["starts_resent"] >= 30, result
+    assert result["duplicates"] == 0 and result["dropped_by_estimator"] > 0, result
+    log = second.log_path.read_text()
+    stats = json.loads(log.split("estimator done: ", 1)[1].split(" transport ")[0])
+    assert stats["runs_started"] == 30, stats  # the rigs' starts, sent again
+    assert stats["answered"] >= 30 * 20, stats  # at least 2 s of every rig served again

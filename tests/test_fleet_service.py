@@ -12,6 +12,7 @@ import threading
 import time
 import uuid
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -163,6 +164,78 @@ def test_reassign_takes_over_from_the_last_followed_estimate():
     assert ans[0].soc == alone.step(1.0, 50.0, 25.0, 4.2 - 4.1)
 
 
+def _gw_tick(gw, fleet, slots, k, current_A=5.0):
+    """One tick of gateway rows for `slots` (sample k, time 0.1 k): (answered slots, socs)."""
+    slots = np.asarray(slots, dtype=np.int64)
+    n = len(slots)
+    rows, soc = gw.step(
+        slots, np.full(n, k, dtype=np.uint64), np.full(n, 0.1 * k), np.full(n, current_A),
+        np.full(n, 50.0), np.full(n, 25.0), np.ones(n, dtype=bool), fleet.counters,
+    )  # fmt: skip
+    return slots[rows].tolist(), soc
+
+
+def _gw_starts(slots, run_id="r"):
+    from codec.batch import BatchStart
+
+    return [BatchStart(s, f"rig{s}", run_id, "fleet", 10**6, 0.1, 0.5) for s in slots]
+
+
+def test_a_gateway_rows_before_any_start_are_dropped_not_a_crash():
+    fleet = FleetEstimator("layout2")
+    gw = fleet.gateway("gw")
+    assert _gw_tick(gw, fleet, [0, 3, 70], 0)[0] == []  # nothing known yet: all dropped
+    assert fleet.counters.before_start == 3
+    gw.start_many(_gw_starts([3]), serve=True)
+    assert _gw_tick(gw, fleet, [0, 3, 70], 1)[0] == [3]
+
+
+def test_a_gateway_rig_left_out_of_its_batches_expires_alone():
+    clock = [0.0]
+    fleet = FleetEstimator("layout2", idle_timeout_s=2.0, clock=lambda: clock[0])
+    gw = fleet.gateway("gw")
+    gw.start_many(_gw_starts([0, 1, 2]), serve=True)
+    for k in range(40):  # rig 2 falls silent after 1 s; the gateway keeps ticking
+        clock[0] = 0.1 * k
+        gw = fleet.gateway("gw")
+        slots = [0, 1, 2] if k < 10 else [0, 1]
+        gw.touch(slots)
+        assert _gw_tick(gw, fleet, slots, k)[0] == slots
+        fleet.expire()
+    assert fleet.counters.expired == 1 and gw.active[:3].tolist() == [True, True, False]
+    assert len(fleet._steppers["pack"]) == 2  # its stepper slot was freed
+    clock[0] = 10.0  # the whole gateway silent: everything goes
+    fleet.expire()
+    assert fleet.gateways == {} and fleet.counters.expired == 3
+    assert len(fleet._steppers["pack"]) == 0
+
+
+def test_a_gateway_handed_to_another_shard_resumes_from_its_last_estimates():
+    a, b = FleetEstimator("layout2"), FleetEstimator("layout2")
+    ga = a.gateway("gw")
+    ga.start_many(_gw_starts([0, 5, 9]), serve=True)
+    for k in range(20):
+        done, soc_a = _gw_tick(ga, a, [0, 5, 9], k, current_A=3.0 + k)
+    record = msgpack.unpackb(msgpack.packb(ga.export()))  # as it travels
+    ga.release_all()
+    # b never saw the starts (a shard that just (re)joined): the record brings the runs
+    assert b.adopt_gateway("gw", record) == 3
+    gb = b.gateways["gw"]
+    assert gb.take_all() == 3
+    assert _gw_tick(gb, b, [0, 5, 9], 19)[1].tolist() == soc_a.tolist()  # a resend: cached
+    done, soc_b = _gw_tick(gb, b, [0, 5, 9], 20, current_A=1.0)
+    for slot, soc in zip(done, soc_b.tolist(), strict=True):
+        alone = make_estimator("layout2")
+        alone.reset(float(soc_a[[0, 5, 9].index(slot)]))
+        assert soc == alone.step(1.0, 50.0, 25.0, 0.1 * 20 - 0.1 * 19)
+    # a slot holding another (later) run here keeps it; a malformed record changes nothing
+    gb.start_many(_gw_starts([5], run_id="later"), serve=True)
+    assert b.adopt_gateway("gw", record) == 2 and gb.run_id[5] == "later"
+    bad = dict(record, slot=record["slot"][:1])
+    with pytest.raises(ValueError, match="different lengths"):
+        b.adopt_gateway("gw", bad)
+
+
 # --- real processes over Zenoh ---------------------------------------------------------------
 
 
@@ -174,6 +247,8 @@ def _conf(listen=(), connect=()) -> zenoh.Config:
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        # reconnect to a restarted shard within 0.2 s (zenoh's default: 1 s, doubling to 4 s)
+        c.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 200}')
     return c
 
 
@@ -410,6 +485,100 @@ def test_two_shards_answer_every_measurement_once_and_fail_over(tmp_path):
         out2 = _stop(s2)
     stats = json.loads(out2.split("estimator done: ", 1)[1].split(" transport ")[0])
     assert stats["taken"] > 50 and stats["answered"] > 0, out2  # the returned shard serves again
+    assert "handed over" in out1, out1
+
+
+class GatewayClient:
+    """A stock-zenoh gateway: one measurement batch per tick for `n` rigs, answers collected."""
+
+    def __init__(self, endpoints: list[str], name: str, n: int) -> None:
+        from codec.batch import decode_estimate_batch
+
+        self.session = zenoh.open(_conf(connect=endpoints))
+        self.name, self.n, self.tick = name, n, 0
+        self.lock = threading.Lock()
+        self.got: list[tuple[int, int]] = []  # (slot, sample) of every answered row
+
+        def on_batch(sample):
+            e = decode_estimate_batch(sample.payload.to_bytes())
+            with self.lock:
+                self.got += zip(e.slot.tolist(), e.sample.tolist(), strict=True)
+
+        self.sub = self.session.declare_subscriber(f"soc-hil/{name}/estimator/batch", on_batch)
+        self.pub = self.session.declare_publisher(
+            f"soc-hil/{name}/gateway/batch", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+    def send_tick(self) -> None:
+        from codec.batch import MeasurementBatch, encode_batch
+
+        k, n = self.tick, self.n
+        starts = tuple(_gw_starts(range(n), run_id=f"{self.name}-run")) if k == 0 else ()
+        self.pub.put(encode_batch(MeasurementBatch(
+            seq=k, slot=np.arange(n, dtype=np.uint32), sample=np.full(n, k, dtype=np.uint64),
+            time_s=np.full(n, 0.1 * k), current_A=np.linspace(-5.0, 20.0, n),
+            voltage_V=np.full(n, 50.0), temperature_C=np.full(n, 25.0), starts=starts,
+        )))  # fmt: skip
+        self.tick += 1
+
+    def answered(self, sample: int) -> int:
+        with self.lock:
+            return sum(1 for _, k in self.got if k == sample)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def test_a_gateway_fails_over_and_moves_back_to_its_returning_shard(tmp_path):
+    """A gateway served by shard 2: shard 2 killed with -9, shard 1 takes it on at once; shard 2
+    back (a new process that never saw the gateway's run starts): the gateway is handed back
+    and served by it, no row answered twice."""
+    p1, p2 = free_tcp_ports(["s1", "s2"]).values()
+    e1, e2 = f"tcp/127.0.0.1:{p1}", f"tcp/127.0.0.1:{p2}"
+    prefix = f"gw{uuid.uuid4().hex[:6]}"
+    ring = ShardRing(1, {1, 2})
+    name = next(f"{prefix}-{i}" for i in range(100) if ring.owner(f"{prefix}-{i}") == 2)
+    r1, r2 = str(tmp_path / "s1.ready"), str(tmp_path / "s2.ready")
+    s1 = _shard(1, prefix, e1, [], r1)
+    s2 = _shard(2, prefix, e2, [e1], r2)
+    client = None
+    n = 20
+
+    def ticks(count: int) -> None:
+        for _ in range(count):
+            client.send_tick()
+            time.sleep(0.1)
+
+    try:
+        _ready(r1, s1)
+        _ready(r2, s2)
+        time.sleep(1.5)  # both past their join grace
+        client = GatewayClient([e1, e2], name, n)
+        time.sleep(0.5)
+        ticks(10)
+        assert wait_until(lambda: client.answered(9) == n, 10)
+        s2.send_signal(signal.SIGKILL)
+        s2.wait(10)
+        ticks(30)
+        assert wait_until(lambda: client.answered(client.tick - 1) == n, 10)
+        s2 = _shard(2, prefix, e2, [e1], r2 + "b")
+        _ready(r2 + "b", s2)
+        ticks(40)
+        last = client.tick - 1
+        assert wait_until(lambda: client.answered(last) == n, 10), _stop(s2)
+        # the last 2 s: every row answered (the move is over)
+        per_tick = [client.answered(k) for k in range(client.tick)]
+        assert all(c == n for c in per_tick[-20:])
+        with client.lock:
+            assert len(set(client.got)) == len(client.got)  # nothing answered twice
+    finally:
+        if client:
+            client.close()
+        out1 = _stop(s1)
+        out2 = _stop(s2)
+    stats = json.loads(out2.split("estimator done: ", 1)[1].split(" transport ")[0])
+    assert stats["taken"] >= 1 and stats["answered"] >= 20 * n, out2  # the returned shard
+    assert stats["handoffs_received"] == n, out2
     assert "handed over" in out1, out1
 
 

@@ -188,7 +188,7 @@ def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(
     assert hil["identical_to_sim"] is True  # slow, not wrong
 
 
-def _start(service, run_id="r1", soc0=0.8):
+def _start(service, run_id="r1", soc0=0.8, level="pack"):
     service.on_run(
         "rig",
         encode(
@@ -200,6 +200,7 @@ def _start(service, run_id="r1", soc0=0.8):
                 samples=10,
                 sample_period_s=0.1,
                 initial_soc=soc0,
+                level=level,
             )
         ),
     )
@@ -267,6 +268,30 @@ def test_estimator_service_answers_a_repeat_from_cache_and_drops_stale():
     assert d.decode(service.on_measurement("rig", _meas(0))).soc == pytest.approx(
         0.5 - 10.0 * 0.1 / (25.0 * 3600), abs=1e-12
     )
+
+
+def test_a_run_start_outside_0_1_starts_clipped_and_a_refused_one_changes_nothing():
+    d = Decoder(Estimate)
+    service = EstimatorService("coulomb")
+    _start(service, soc0=1.04)  # the wire allows -0.05..1.05: the estimator starts from 1
+    assert d.decode(service.on_measurement("rig", _meas(0))).soc == pytest.approx(
+        1.0 - 10.0 * 0.1 / (25.0 * 3600), abs=1e-12
+    )
+    _start(service, run_id="r2", soc0=-0.02, level="cell")  # another level: a cell counter
+    e = d.decode(service.on_measurement("rig", _meas(0, 1.0, 3.7)))
+    assert e.model == "coulomb:3Ah"
+    assert e.soc == pytest.approx(0.0 - 1.0 * 0.1 / (3.0 * 3600), abs=1e-12)
+    narx = EstimatorService("layout2")
+    _start(narx)
+    before = d.decode(narx.on_measurement("rig", _meas(0)))
+    estimator = narx.rigs["rig"].estimator
+    _start(narx, run_id="cell-run", soc0=1.04, level="cell")  # refused: a pack model
+    state = narx.rigs["rig"]
+    assert state.refused == 1 and state.run_id is None and state.estimator is estimator
+    assert narx.on_measurement("rig", _meas(1)) is None  # no run: nothing answered, no error
+    _start(narx, run_id="r3", soc0=0.8)  # the next pack run serves again, as from new
+    again = d.decode(narx.on_measurement("rig", _meas(0)))
+    assert again.soc == before.soc
 
 
 def test_estimator_service_rehearsal_changes_no_answer_and_no_counter():

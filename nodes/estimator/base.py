@@ -36,6 +36,12 @@ class Estimator(Protocol):
     ) -> float: ...
 
 
+def start_soc(announced_soc: float) -> float:
+    """The SOC an estimator starts a run from: the run's announced ``initial_soc`` (the wire
+    allows -0.05..1.05, a BMS's stored value a hair outside) clipped into 0..1."""
+    return min(max(float(announced_soc), 0.0), 1.0)
+
+
 def check_initial_soc(initial_soc) -> float:
     """Validated initial SOC as a float in 0..1 (``ValueError`` naming the value otherwise)."""
     try:

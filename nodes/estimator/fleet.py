@@ -62,6 +62,7 @@ class FleetCounters:
     resent: int = 0  #: answered again from the cache (the same seq as the last)
     stale: int = 0  #: older than the rig's last sample: dropped
     before_start: int = 0  #: no run known for the rig: dropped
+    invalid_rows: int = 0  #: batch rows with a value out of the per-rig rules or a repeated slot
     not_served: int = 0  #: the rig is served by another shard: left to it
     refused: int = 0  #: runs of a level the model does not run at
     clipped: int = 0
@@ -206,15 +207,25 @@ class FleetEstimator:
         return True
 
     def expire(self) -> list[str]:
-        """Forget the rigs idle for longer than the idle timeout; returns their keys."""
+        """Forget the rigs idle for longer than the idle timeout (a gateway's rig: no row of
+        it, or a gateway silent that long); returns the per-rig keys."""
         limit = self._clock() - self.idle_timeout_s
         gone = [k for k, r in self.rigs.items() if r.last_seen_s < limit]
         for k in gone:
             self._free_slot(self.rigs.pop(k))
-        for name in [g for g, gw in self.gateways.items() if gw.last_seen_s < limit]:
-            self.counters.expired += self.gateways.pop(name).free_all()
+        for name, gw in list(self.gateways.items()):
+            if gw.last_seen_s < limit:
+                self.counters.expired += self.gateways.pop(name).free_all()
+            else:
+                self.counters.expired += gw.expire(limit)
         self.counters.expired += len(gone)
         return gone
+
+    def adopt_gateway(self, name: str, record: dict) -> int:
+        """A gateway's handoff record (`GatewayRuns.export` of another shard), merged into what
+        this process knows of it; returns the
+        slots taken from it. ValueError if malformed."""
+        return self.gateway(name).adopt(record)
 
     # --- serving -----------------------------------------------------------------------------
     def step(self, rows: Iterable[Row]) -> list[Answer]:
@@ -434,9 +445,11 @@ class GatewayRuns:
         self.last_soc = np.zeros(n)
         self.period_s = np.zeros(n)
         self.initial_soc = np.zeros(n)
+        self.seen_s = np.zeros(n)  # when the slot's last row (or start) came [s, the clock's]
         self.run_id: dict[int, str] = {}
         self.rig_name: dict[int, str] = {}
         self.last_seen_s = 0.0
+        self._grow(1)  # never empty: a row's slot can be looked up before any start
 
     def _grow(self, size: int) -> None:
         old = len(self.active)
@@ -454,6 +467,7 @@ class GatewayRuns:
             "last_soc",
             "period_s",
             "initial_soc",
+            "seen_s",
         ):
             a = getattr(self, name)
             b = np.zeros(new, dtype=a.dtype)
@@ -489,6 +503,7 @@ class GatewayRuns:
         self.period_s[slots] = [f[3] for f in fields]
         self.initial_soc[slots] = socs
         self.has_last[slots] = False
+        self.seen_s[slots] = self.last_seen_s
         for slot, f in zip(slots.tolist(), fields, strict=True):
             self.rig_name[slot], self.run_id[slot] = f[0], f[1]
         if serve:
@@ -532,6 +547,78 @@ class GatewayRuns:
             self.free(s)
         return len(slots)
 
+    def touch(self, slot) -> None:
+        """The rows of a message came (at `last_seen_s`): their rigs are not idle."""
+        slot = np.asarray(slot, dtype=np.int64)
+        slot = slot[slot < len(self.active)]
+        self.seen_s[slot[self.active[slot]]] = self.last_seen_s
+
+    def expire(self, limit_s: float) -> int:
+        """Free the slots without a row (or start) since `limit_s`; returns how many."""
+        idle = np.flatnonzero(self.active & (self.seen_s < limit_s))
+        for s in idle.tolist():
+            self.free(s)
+        return len(idle)
+
+    def export(self) -> dict:
+        """The active slots' runs and last estimates as msgpack-ready columns (lists)."""
+        slots = np.flatnonzero(self.active)
+        return {
+            "slot": slots.tolist(),
+            "rig": [self.rig_name[s] for s in slots.tolist()],
+            "run_id": [self.run_id[s] for s in slots.tolist()],
+            "level": [self._LEVELS[c] for c in self.level[slots].tolist()],
+            "sample_period_s": self.period_s[slots].tolist(),
+            "initial_soc": self.initial_soc[slots].tolist(),
+            "has_last": self.has_last[slots].tolist(),
+            "sample": self.last_seq[slots].tolist(),
+            "time_s": self.last_time_s[slots].tolist(),
+            "soc": self.last_soc[slots].tolist(),
+        }
+
+    def adopt(self, record: dict) -> int:
+        """Merge an `export` of another shard: slots unknown here (or of the same run) take its
+        run and, if newer, its last estimate; a slot holding another run here keeps it (a later
+        start). Returns the slots taken. ValueError if malformed (nothing changed then)."""
+        keys = ("slot", "rig", "run_id", "level", "sample_period_s", "initial_soc", "has_last",
+                "sample", "time_s", "soc")  # fmt: skip
+        if not isinstance(record, dict) or not all(isinstance(record.get(k), list) for k in keys):
+            raise ValueError("bad gateway handoff record")
+        cols = [record[k] for k in keys]
+        if len({len(c) for c in cols}) != 1:
+            raise ValueError("bad gateway handoff record: columns of different lengths")
+        rows = []
+        for slot, rig, run_id, level, period, soc0, has, sample, t, soc in zip(*cols, strict=True):
+            if not (isinstance(slot, int) and 0 <= slot < MAX_GATEWAY_SLOTS
+                    and level in self._LEVELS and isinstance(rig, str)
+                    and isinstance(run_id, str)):  # fmt: skip
+                raise ValueError(f"bad gateway handoff entry for slot {slot!r}")
+            rows.append((slot, rig, run_id, level, float(period), float(soc0), bool(has),
+                         int(sample), float(t), float(soc)))  # fmt: skip
+        if rows:
+            self._grow(max(r[0] for r in rows) + 1)
+        taken = 0
+        for slot, rig, run_id, level, period, soc0, has, sample, t, soc in rows:
+            if self.active[slot] and self.run_id.get(slot) != run_id:
+                continue
+            if not self.active[slot]:
+                self.active[slot] = True
+                self.served[slot] = False
+                self.level[slot] = self._LEVELS.index(level)
+                self.period_s[slot], self.initial_soc[slot] = period, soc0
+                self.has_last[slot] = False
+                self.run_id[slot], self.rig_name[slot] = run_id, rig
+            self.seen_s[slot] = self.last_seen_s
+            if (
+                has
+                and not self.served[slot]
+                and (not self.has_last[slot] or sample > int(self.last_seq[slot]))
+            ):
+                self.has_last[slot] = True
+                self.last_seq[slot], self.last_time_s[slot], self.last_soc[slot] = sample, t, soc
+            taken += 1
+        return taken
+
     def step(
         self, slot, sample, time_s, current_A, voltage_V, temperature_C, valid, counters
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -547,7 +634,9 @@ class GatewayRuns:
         resend = has & (sample == self.last_seq[s])
         stale = has & (sample < self.last_seq[s])
         fresh = known & ~resend & ~stale
-        counters.before_start += int(n - known.sum())
+        valid = np.asarray(valid, dtype=bool)
+        counters.invalid_rows += int(n - np.count_nonzero(valid))
+        counters.before_start += int(np.count_nonzero(valid) - known.sum())
         counters.resent += int(resend.sum())
         counters.stale += int(stale.sum())
         soc = np.where(resend, self.last_soc[s], np.nan)

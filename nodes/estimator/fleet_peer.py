@@ -84,6 +84,7 @@ class FleetPeer:
         self._ring_dirty = threading.Event()
         self._joined_s: float | None = None
         self._handed: dict[str, tuple[int, float, float]] = {}
+        self._handed_gateways: set[str] = set()  # gateways handed to this shard (in its grace)
         self.handoffs_sent = 0
         self.handoffs_received = 0
 
@@ -97,7 +98,7 @@ class FleetPeer:
             return True
         if not self.ring.owns(route):
             return False
-        return not self._in_grace() or route in self._handed
+        return not self._in_grace() or route in self._handed or route in self._handed_gateways
 
     def _on_token(self, key: str, alive: bool) -> None:
         tail = key.rsplit("/", 1)[1]
@@ -114,8 +115,11 @@ class FleetPeer:
         if not isinstance(obj, dict) or obj.get("type") != "handoff" or obj.get("v") != 1:
             raise ValueError("not a handoff message")
         rigs = obj.get("rigs")
+        gateways = obj.get("gateways", {})
         if not isinstance(rigs, dict):
             raise ValueError("bad handoff `rigs`")
+        if not isinstance(gateways, dict) or not all(isinstance(g, str) for g in gateways):
+            raise ValueError("bad handoff `gateways`")
         with self._lock:
             mine = {}
             for key, record in rigs.items():
@@ -128,7 +132,13 @@ class FleetPeer:
                         raise ValueError(f"bad handoff entry for {key!r}: {exc}") from None
             self._handed.update(mine)
             self.handoffs_received += len(mine)
-        if mine:
+            taken = 0
+            for name, record in gateways.items():
+                if self.ring.owns(name):
+                    taken += self.fleet.adopt_gateway(name, record)
+                    self._handed_gateways.add(name)
+            self.handoffs_received += taken
+        if mine or taken:
             self._ring_dirty.set()
 
     def _apply_ring(self) -> None:
@@ -140,15 +150,22 @@ class FleetPeer:
                 if r.slot is not None and not self.owns(r.route)
             ]
             states = {k: self.fleet.export(k) for k in released}
+            gw_states = {
+                name: gw.export()
+                for name, gw in self.fleet.gateways.items()
+                if gw.served.any() and not self.owns(name)
+            }
             moved = self.fleet.reassign(self._handed)
             if not self._in_grace():
                 self._handed.clear()
+                self._handed_gateways.clear()
         handoff = {k: v for k, v in states.items() if v is not None}
-        if handoff:
-            self._handoff_pub.put(
-                msgpack.packb({"v": 1, "type": "handoff", "from": self.ring.me, "rigs": handoff})
-            )
-            self.handoffs_sent += len(handoff)
+        if handoff or gw_states:
+            msg = {"v": 1, "type": "handoff", "from": self.ring.me, "rigs": handoff}
+            if gw_states:
+                msg["gateways"] = gw_states
+            self._handoff_pub.put(msgpack.packb(msg))
+            self.handoffs_sent += len(handoff) + sum(len(g["slot"]) for g in gw_states.values())
         if moved["taken"] or moved["released"]:
             log.warning(
                 "shard %d: took %d rigs, handed over %d (live shards %s)",
@@ -206,6 +223,7 @@ class FleetPeer:
             gw = self.fleet.gateway(gateway)
             serve = self.owns(gateway)
             started, refused = gw.start_many(b.starts, serve)
+            gw.touch(b.slot)
             c.runs_started += started
             c.refused += refused
             if not serve:
@@ -246,7 +264,8 @@ class FleetPeer:
         with self._lock:
             gw = self.fleet.gateways.get(gateway)
             if gw is not None and not self.owns(gateway):
-                gw.follow(e.slot, e.sample, e.time_s, e.soc)
+                ok = e.valid
+                gw.follow(e.slot[ok], e.sample[ok], e.time_s[ok], e.soc[ok])
 
     def _stepper(self, stop: StopFlag) -> None:
         """Steps everything queued while a step ran as one batch, and publishes one estimate

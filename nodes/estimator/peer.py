@@ -53,7 +53,7 @@ from codec.messages import (
 from nodes.argtypes import fraction, int_at_least, positive_float
 from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
-from nodes.estimator.base import check_initial_soc
+from nodes.estimator.base import check_initial_soc, start_soc
 from nodes.estimator.fleet import DEFAULT_IDLE_TIMEOUT_S
 from nodes.runtime import (
     PLANT_GONE_GRACE_S,
@@ -235,15 +235,15 @@ class EstimatorService:
             state = self.rigs[rig] = RigState(self._make(self._model_spec))
         return state
 
-    def _at_level(self, rig: str, state: RigState, msg: RunControl) -> bool:
-        """Make the rig's estimator one of the run's level; False (run refused) if none is."""
-        if getattr(state.estimator, "level", "pack") != msg.level:
+    def _at_level(self, rig: str, state: RigState, msg: RunControl):
+        """The rig's estimator, or a new one, of the run's level; None (run refused) if the
+        model runs at no such level. The rig's estimator is not changed."""
+        est = state.estimator
+        if getattr(est, "level", "pack") != msg.level:
             est = self._make(self._model_spec, level=msg.level)
-            if getattr(est, "level", "pack") == msg.level:
-                state.estimator = est
-        level = getattr(state.estimator, "level", "pack")
+        level = getattr(est, "level", "pack")
         if level == msg.level:
-            return True
+            return est
         if state.refused_run_id != msg.run_id:
             state.refused += 1
             state.refused_run_id = msg.run_id
@@ -253,12 +253,12 @@ class EstimatorService:
                 rig,
                 msg.run_id,
                 msg.level,
-                state.estimator.model_id,
+                est.model_id,
                 level,
                 level,
                 msg.level,
             )
-        return False
+        return None
 
     def on_run(self, rig: str, payload: bytes) -> None:
         msg = self._run_decoder.decode(payload)
@@ -268,19 +268,21 @@ class EstimatorService:
                 if msg.run_id == state.run_id:
                     state.last_seen_s = time.monotonic()
                     return  # a repeated announcement
-                if not self._at_level(rig, state, msg):
+                est = self._at_level(rig, state, msg)
+                if est is None:
                     state.run_id = None
                     return
-                soc0 = self._override if self._override is not None else msg.initial_soc
+                soc0 = self._override if self._override is not None else start_soc(msg.initial_soc)
                 stored = self._store.load(rig) if self._store is not None else None
                 resume = (
                     stored is not None
                     and stored["run_id"] == msg.run_id
-                    and stored.get("model_id") == state.estimator.model_id
+                    and stored.get("model_id") == est.model_id
                 )
                 if resume:
                     soc0 = float(stored["soc"])
-                state.estimator.reset(check_initial_soc(soc0))
+                est.reset(check_initial_soc(soc0))  # before any change: a failure leaves all
+                state.estimator = est
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
                 state.last_seq = state.last_time_s = state.last_reply = None
                 state.last_payload = None

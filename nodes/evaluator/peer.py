@@ -45,6 +45,7 @@ from nodes import paths
 from nodes.argtypes import int_at_least
 from nodes.errors import UserError
 from nodes.estimator import ESTIMATOR_SPECS, make_estimator, run_offline
+from nodes.estimator.base import start_soc
 from nodes.evaluator.summary import SummaryRow, load_summary, write_summary
 from nodes.metrics import soc_metrics
 from nodes.runtime import (
@@ -333,7 +334,7 @@ def score_run(
             st["voltage_V"][idx],
             st["temperature_C"][idx],
             st["time_s"][idx],
-            st.initial_soc,
+            start_soc(st.initial_soc),  # as the estimator starts it
         )
         ok = have_ref & np.isfinite(sim)
         rows.append(
