@@ -78,6 +78,16 @@ def ensure_datasets(data_dir: Path, names: tuple[str, ...], seed: int) -> dict[s
             f"datasets are {', '.join(DATASET_NAMES)})"
         )
     if missing:
+        # only into a folder of its own: never among a user's (e.g. measured) files
+        ours = not data_dir.exists() or (data_dir / "datasets.json").exists()
+        if not ours and data_dir.is_dir() and not any(data_dir.rglob("*.csv")):
+            ours = True
+        if not ours:
+            raise UserError(
+                f"dataset {missing[0]!r} not found in {data_dir}, which holds other files: "
+                f"the generated datasets go to a new or empty folder or one of `soc-hil "
+                f"datasets` (run `soc-hil datasets --out DIR` and pass --data-dir DIR)"
+            )
         print(f"generating datasets in {data_dir} (seed {seed}) ...", file=sys.stderr)
         generate(data_dir, seed=seed)
     return files

@@ -222,3 +222,17 @@ def test_demo_refuses_a_model_of_the_other_level_before_starting(tmp_path):
     assert proc.returncode == 2
     assert "cell-level file" in proc.stderr and "--scale-to pack" in proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_demo_generates_no_datasets_among_other_files(tmp_path):
+    measured = tmp_path / "measured"
+    measured.mkdir()
+    excerpt = Path(__file__).parent / "data" / "lg_hg2_551_US06_excerpt.csv"
+    (measured / excerpt.name).write_bytes(excerpt.read_bytes())
+    proc = soc_hil(
+        "demo", "--data-dir", str(measured), "--datasets", "lg_hg2_551_US06", "test_a",
+        "--layouts", "coulomb", "--out", str(tmp_path / "run"), timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "'test_a' not found in" in proc.stderr and "soc-hil datasets --out DIR" in proc.stderr
+    assert sorted(p.name for p in measured.iterdir()) == [excerpt.name]  # nothing written

@@ -294,6 +294,25 @@ def test_a_run_start_outside_0_1_starts_clipped_and_a_refused_one_changes_nothin
     assert again.soc == before.soc
 
 
+def test_a_sample_the_protocol_cannot_carry_stops_the_plant_before_its_run():
+    from nodes.dataset import Dataset
+    from nodes.errors import UserError
+    from nodes.plant.peer import RunSender
+    from nodes.transport.udp import Addr, UdpTransport
+
+    n = 50
+    current = np.full(n, 10.0)
+    current[37] = 2.0e4  # beyond the wire's ±10,000 A
+    ds = Dataset("big", 0.1 * np.arange(1, n + 1), current, current, np.full(n, 50.0),
+                 np.full(n, 25.0), np.linspace(0.8, 0.79, n))  # fmt: skip
+    nowhere = [Addr("127.0.0.1", 9)]  # nothing is sent: the run is refused before
+    with (
+        UdpTransport(listen={}, peers={"reference": nowhere, "measurement": nowhere}) as t,
+        pytest.raises(UserError, match=r"big: sample 37 \(time 3.8 s\) cannot be sent: bad"),
+    ):
+        RunSender(t, ds)
+
+
 def test_estimator_service_rehearsal_changes_no_answer_and_no_counter():
     plain, rehearsed = EstimatorService("layout2"), EstimatorService("layout2")
     rehearsed.rehearse("rig")  # an unknown rig: nothing to do

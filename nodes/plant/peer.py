@@ -156,17 +156,34 @@ class RunSender:
         self._decoder = Decoder(Estimate)
         self._lock = threading.Lock()
         self._progress = threading.Condition(self._lock)
-        self._rows = list(
-            zip(
-                run.time_s.tolist(),
-                run.current_A.tolist(),
-                run.voltage_V.tolist(),
-                run.temperature_C.tolist(),
-                run.soc.tolist(),
-                run.current_true_A.tolist(),
-                strict=True,
-            )
+        rows = zip(
+            run.time_s.tolist(),
+            run.current_A.tolist(),
+            run.voltage_V.tolist(),
+            run.temperature_C.tolist(),
+            run.soc.tolist(),
+            run.current_true_A.tolist(),
+            strict=True,
         )
+        # every frame encoded before the run: off the round trip, and a sample the protocol
+        # cannot carry stops the plant before its start, not half-way in an estimate callback
+        self._frames: list[tuple[bytes, bytes]] = []
+        for k, (t, i_meas, v, temp, soc, i_true) in enumerate(rows):
+            try:
+                self._frames.append(
+                    (
+                        encode(Reference(seq=k, time_s=t, soc=soc, current_true_A=i_true)),
+                        encode(
+                            Measurement(
+                                seq=k, time_s=t, current_A=i_meas, voltage_V=v, temperature_C=temp
+                            )
+                        ),
+                    )
+                )
+            except ValueError as exc:
+                raise UserError(
+                    f"{run.name}: sample {k} (time {t:g} s) cannot be sent: {exc}"
+                ) from None
         self.sent_s = np.full(run.n, np.nan)
         self.arrival_s = np.full(run.n, np.nan)
         self.sent = 0  # samples [0, sent) have been sent
@@ -174,26 +191,14 @@ class RunSender:
         self.stats = PlantStats(samples=run.n)
         self._last_measurement = b""
         self._last_reference = b""
-        self._next: tuple[int, bytes, bytes] | None = None
-
-    def _encode(self, k: int) -> tuple[int, bytes, bytes]:
-        t, i_meas, v, temp, soc, i_true = self._rows[k]
-        return (
-            k,
-            encode(Reference(seq=k, time_s=t, soc=soc, current_true_A=i_true)),
-            encode(Measurement(seq=k, time_s=t, current_A=i_meas, voltage_V=v, temperature_C=temp)),
-        )
 
     def _send(self, k: int) -> None:
-        # The frames of sample k were encoded while k-1 was in flight: off the round trip.
-        frames = self._next if self._next is not None and self._next[0] == k else self._encode(k)
-        _, self._last_reference, self._last_measurement = frames
+        self._last_reference, self._last_measurement = self._frames[k]
         self._pub["reference"].put(self._last_reference)
         self.sent_s[k] = time.perf_counter()
         self._pub["measurement"].put(self._last_measurement)
         self.sent = k + 1
         self.stats.sent += 1
-        self._next = self._encode(k + 1) if k + 1 < self.run.n else None
 
     def on_estimate(self, payload: bytes) -> None:
         msg = self._decoder.decode(payload)
