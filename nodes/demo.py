@@ -172,6 +172,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_data_args(parser)
 
 
+def warn_coverage(est, ds) -> None:
+    """Log what of `ds` lies outside what NARX estimator `est` was trained on (a warning, not an
+    error: the run is still a valid test, of extrapolation)."""
+    model = getattr(est, "model", None)
+    if model is None:
+        return
+    from nodes.dataset import sample_dt_s
+    from nodes.estimator.narx import input_coverage
+
+    for line in input_coverage(
+        model, ds.current_A, ds.voltage_V, ds.temperature_C, sample_dt_s(ds.time_s)
+    ):
+        log.warning("%s on %s: %s: its estimates there extrapolate", est.model_id, ds.name, line)
+
+
 def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:
     """The plants' data flags, after checking that every file can be read and every estimator
     runs at its level (``UserError`` naming the file or the model otherwise)."""
@@ -186,6 +201,7 @@ def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:
                 raise UserError(f"bad --layouts {spec!r}: {exc}") from None
             if est.level != ds.level:
                 read_data(args, f"model {est.model_id}", est.level, path=path, flag="--datasets")
+            warn_coverage(est, ds)
     flags = []
     if args.current_sign:
         flags += ["--current-sign", args.current_sign]

@@ -140,3 +140,24 @@ def test_rehearse_before_reset_is_an_error(spec):
     est = make_estimator(spec)
     with pytest.raises(RuntimeError, match="reset"):
         est.rehearse(1.0, 50.0, 25.0, 0.1)
+
+
+def test_input_coverage_names_what_lies_outside_the_training_ranges():
+    from nodes.estimator.narx import input_coverage
+
+    model = make_estimator("layout2").model
+    j = model.arch.inputs.index("voltage_V")
+    lo, hi = float(model.x_min[j]), float(model.x_max[j])
+    n = 1000
+    current, temp, dt = np.full(n, 10.0), np.full(n, 25.0), np.full(n, 0.1)
+    inside = np.full(n, 0.5 * (lo + hi))
+    assert input_coverage(model, current, inside, temp, dt) == []
+    low = inside.copy()
+    low[:200] = lo - 0.2 * (hi - lo)  # a fifth of the run far below what it was trained on
+    [line] = [x for x in input_coverage(model, current, low, temp, dt) if x.startswith("voltage_V")]
+    assert "20.0 % of the samples outside the trained" in line
+    edge = inside.copy()
+    edge[:200] = lo - 0.04 * (hi - lo)  # within the margin
+    assert not any(
+        x.startswith("voltage_V:") for x in input_coverage(model, current, edge, temp, dt)
+    )

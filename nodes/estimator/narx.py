@@ -319,6 +319,33 @@ class NarxModel:
         return np.tanh(z @ self.W1.T + self.b1) @ self.W2 + self.b2
 
 
+#: inputs this much of the training range beyond its ends still count as inside it
+COVERAGE_MARGIN = 0.05
+#: a share of the samples outside the training range above this is worth a warning
+COVERAGE_WARN_FRACTION = 0.01
+
+
+def input_coverage(model: NarxModel, current_A, voltage_V, temperature_C, dt_s) -> list[str]:
+    """What of a record (series of shape (n,)) lies outside the ranges the network was trained
+    on (its scaling, widened by `COVERAGE_MARGIN` of each span): one line per input with more
+    than `COVERAGE_WARN_FRACTION` of the samples outside, e.g. ``voltage_V: 12.0 % of the
+    samples outside the trained 46.9…57.2 (35.0…58.1 here)``; empty when the record is
+    covered. There the network extrapolates and its estimates are not backed by training."""
+    xs = input_series(model.arch, current_A, voltage_V, temperature_C, dt_s)
+    out = []
+    for j, name in enumerate(model.arch.inputs):
+        lo, hi = float(model.x_min[j]), float(model.x_max[j])
+        pad = COVERAGE_MARGIN * (hi - lo)
+        x = xs[:, j]
+        outside = float(np.mean((x < lo - pad) | (x > hi + pad))) if x.size else 0.0
+        if outside > COVERAGE_WARN_FRACTION:
+            out.append(
+                f"{name}: {100 * outside:.1f} % of the samples outside the trained "
+                f"{lo:.4g}…{hi:.4g} ({float(x.min()):.4g}…{float(x.max()):.4g} here)"
+            )
+    return out
+
+
 def loop_diagnostics(
     model: NarxModel, current_A, voltage_V, temperature_C, soc, sample_period_s: float, dt_s=None
 ) -> dict:
