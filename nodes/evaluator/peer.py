@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import json
 import logging
 import math
 import threading
@@ -626,6 +627,8 @@ def serve(
     finally:
         ev.poll(stopping=True)
         ev.write_summary()
+        stats = json.dumps(transport.stats())
+        log.info("evaluator done: %d runs; transport %s", ev.runs_done, stats)
 
 
 def run(args: argparse.Namespace) -> int:
