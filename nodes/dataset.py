@@ -23,17 +23,23 @@ Three file formats are read (:func:`load_csv` tells them apart by the header):
   caller (``current_sign``, default discharge-positive). The level is the voltage's: a file whose
   voltage never exceeds :data:`CELL_VOLTAGE_MAX_V` is one cell, else a pack.
 
-Measured files (the last two) are checked and handled the same way:
+Every file is checked the same way (a dataset CSV too; its time is kept as written):
 
-* the reference is coulomb-counted from a full charge and may start a hair above 1 (e.g.
-  1.0026): values within :data:`SOC_SLACK` of 0..1 are clipped into it, values further out are
-  an error; without a ``soc`` column the reference is NaN and :func:`require_reference` refuses
-  the file for anything that scores against it;
-* time steps are kept as measured (0.5–1.1 s, irregular; a generic file's time counts from its
-  first row); a step that is not positive, or a gap
-  longer than :data:`MAX_STEP_FACTOR` nominal periods, is an error naming the row;
-* a non-finite value is an error naming the column and the row;
-* the measured current is also ``current_true_A`` (the reference was counted from it).
+* one header row of comma-separated names (quoted names allowed); blank lines are skipped, every
+  other row has as many fields as the header and a number in each column read, at least 2 rows;
+* the reference may start a hair above 1 (a measured one is coulomb-counted from a full charge,
+  e.g. 1.0026): values within :data:`SOC_SLACK` of 0..1 are clipped into it, values further out
+  are an error naming the row; a generic file without a ``soc`` column has a NaN reference and
+  :func:`require_reference` refuses the file for anything that scores against it;
+* time steps are kept as read (measured: 0.5–1.1 s, irregular; a generic file's time counts from
+  its first row); a step that is not positive, or a gap longer than :data:`MAX_STEP_FACTOR`
+  nominal periods, is an error naming the row;
+* a non-finite value is an error naming the column and the row (a dataset CSV's other columns,
+  such as ``speed_mps``, are kept as read);
+* errors show the values in the file's own unit.
+
+In a measured file (the last two formats) the measured current is also ``current_true_A`` (the
+reference was counted from it).
 
 :func:`to_level` moves a file between the cell and the 48 V pack at equal I/Q, and
 :func:`with_current_error` adds a current-sensor offset and gain error to what the estimator sees.
@@ -41,6 +47,8 @@ Measured files (the last two) are checked and handled the same way:
 
 from __future__ import annotations
 
+import csv
+import io
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -173,23 +181,22 @@ def load_csv(path, current_sign: str | None = None) -> Dataset:
 
     ``current_sign``: for a generic measured CSV, one of :data:`CURRENT_SIGNS` (default
     discharge-positive); the other two formats fix their sign, and giving one for them is an
-    error. Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file and
-    the column or row for anything else wrong.
+    error. Raises ``FileNotFoundError`` for a missing file and ``ValueError`` (one line, naming
+    the file and the column or row) for anything else wrong: not a regular file, not UTF-8 text,
+    a header only or a single data row, a row with another number of fields than the header, a
+    cell that is not a number, and the checks of every format (module docstring).
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"dataset not found: {path}")
     if current_sign is not None and current_sign not in CURRENT_SIGNS:
         raise ValueError(
             f"current sign must be one of {', '.join(CURRENT_SIGNS)}, got {current_sign!r}"
         )
-    with path.open(encoding="utf-8-sig") as fh:
-        header = [h.strip() for h in fh.readline().split(",")]
+    header, body = _read_text(path)
     if all(c in header for c in LG_HG2_COLUMNS):
         fixed = "a measured LG HG2 file"
         generic = None
     else:
-        found = _generic_columns(header)
+        found = _generic_columns(path, header)
         generic = found if all(q in found for q in GENERIC_REQUIRED) else None
         fixed = None if generic else "a dataset CSV"
     if fixed and current_sign is not None:
@@ -198,9 +205,9 @@ def load_csv(path, current_sign: str | None = None) -> Dataset:
             "a current sign applies to generic measured CSVs only"
         )
     if fixed == "a measured LG HG2 file":
-        return _load_lg_hg2(path, header)
+        return _load_lg_hg2(path, header, body)
     if generic is not None:
-        return _load_generic(path, generic, current_sign or CURRENT_SIGNS[0])
+        return _load_generic(path, header, body, generic, current_sign or CURRENT_SIGNS[0])
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         need = ", ".join(
@@ -211,18 +218,133 @@ def load_csv(path, current_sign: str | None = None) -> Dataset:
             f"{', '.join(missing)}; as a generic measured CSV it misses {need} (units in "
             f"brackets, soc [-] optional); a measured LG HG2 file has {', '.join(LG_HG2_COLUMNS)}"
         )
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    if data.shape[0] == 0:
-        raise ValueError(f"{path}: no data rows")
+    twice = sorted({h for h in header if h in COLUMNS and header.count(h) > 1})
+    if twice:
+        raise ValueError(f"{path}: column(s) {', '.join(twice)} given more than once")
+    data = _numbers(path, header, body, list(range(len(header))))
     cols = {h: np.ascontiguousarray(data[:, k]) for k, h in enumerate(header)}
-    for c in REQUIRED_COLUMNS:
-        if not np.all(np.isfinite(cols[c])):
-            raise ValueError(f"{path}: non-finite value in column {c}")
+    _check(path, {c: (c, cols[c]) for c in REQUIRED_COLUMNS}, "time_s", "soc", "s", 1.0)
+    cols["soc"] = np.clip(cols["soc"], 0.0, 1.0)
     extra = {h: v for h, v in cols.items() if h not in REQUIRED_COLUMNS}
     return Dataset(path.stem, *(cols[c] for c in REQUIRED_COLUMNS), extra=extra)
 
 
-def _generic_columns(header: list[str]) -> dict[str, tuple[int, str, str]]:
+def _read_text(path: Path) -> tuple[list[str], str]:
+    """(header names, the text after the header row with ``\\n`` line ends) of a CSV file;
+    ``FileNotFoundError`` if it is missing, ``ValueError`` if it is no UTF-8 text file."""
+    if not path.exists():
+        raise FileNotFoundError(f"dataset not found: {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a data file")
+    if not path.is_file():
+        raise ValueError(f"{path} is not a regular file (a data file is a CSV text file)")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not a UTF-8 text file (byte 0x{raw[exc.start]:02x} at offset {exc.start}): "
+            "a data file is a CSV text file"
+        ) from None
+    if "\x00" in text:
+        raise ValueError(
+            f"{path}: not a text file (it holds NUL bytes): a data file is a CSV text file"
+        )
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    line, _, body = text.partition("\n")
+    if not line.strip():
+        raise ValueError(f"{path}: no header row (the file is empty or starts with a blank line)")
+    header = [h.strip() for h in next(csv.reader([line], skipinitialspace=True))]
+    if len(header) == 1:
+        for sep, name in ((";", "semicolons"), ("\t", "tabs")):
+            if sep in line:
+                raise ValueError(
+                    f"{path}: the header is separated by {name}: soc-hil reads comma-separated "
+                    "files"
+                )
+    if body and not body.endswith("\n"):
+        body += "\n"
+    return header, body
+
+
+def _numbers(path: Path, header: list[str], body: str, usecols: list[int]) -> np.ndarray:
+    """The numbers of columns ``usecols`` of the data rows of ``body``, shape (rows,
+    len(usecols)). Blank lines are skipped; a data row is numbered from 1 after the header.
+    ``ValueError`` naming the file and the row: fewer than 2 rows, a row with another number of
+    fields than the header, a cell that is empty or not a number."""
+    buf = np.frombuffer(body.encode("utf-8"), dtype=np.uint8)
+    ends = np.flatnonzero(buf == 10)
+    starts = np.empty_like(ends)
+    starts[:1] = 0
+    starts[1:] = ends[:-1] + 1
+    commas = np.flatnonzero(buf == 44)
+    fields = np.searchsorted(commas, ends) - np.searchsorted(commas, starts) + 1
+    # a line without a comma may be blank: skipped (a file's last lines often are)
+    blank = np.zeros(ends.size, dtype=bool)
+    for k in np.flatnonzero(fields == 1):
+        blank[k] = not buf[starts[k] : ends[k]].tobytes().strip()
+    if blank.any():  # drop them: the rows numpy reads are the rows counted here
+        body = buf[~np.repeat(blank, ends - starts + 1)].tobytes().decode("utf-8")
+        starts, ends, fields = starts[~blank], ends[~blank], fields[~blank]
+    n = int(ends.size)
+    if n < 2:
+        raise ValueError(
+            f"{path}: {'no data rows (a header only)' if n == 0 else 'only 1 data row'}: "
+            "soc-hil needs at least 2 rows (the sample period is the median step)"
+        )
+    ncols = len(header)
+    for k in np.flatnonzero(fields != ncols):
+        line = buf[starts[k] : ends[k]].tobytes().decode("utf-8")
+        got = len(next(csv.reader([line]))) if '"' in line else int(fields[k])
+        if got != ncols:  # (a quoted cell may hold a comma)
+            raise ValueError(
+                f"{path}: data row {k + 1} has {got} field(s), the header has {ncols}: "
+                f"{_cut(line)!r}"
+            )
+    try:
+        return np.loadtxt(
+            io.StringIO(body),
+            delimiter=",",
+            usecols=usecols,
+            ndmin=2,
+            quotechar='"',
+            comments=None,
+            dtype=np.float64,
+        )
+    except ValueError as exc:
+        raise ValueError(_not_a_number(path, header, body, usecols, exc)) from None
+
+
+def _not_a_number(path: Path, header: list[str], body: str, usecols, exc: Exception) -> str:
+    """The message naming the first cell of ``usecols`` that numpy could not read."""
+    rows = csv.reader(io.StringIO(body))
+    for k, row in enumerate(rows, start=1):
+        for j in usecols:
+            cell = row[j].strip() if j < len(row) else ""
+            if not cell:
+                return f"{path}: {header[j]} in data row {k} is empty"
+            try:
+                float(cell)
+            except ValueError:
+                return f"{path}: {header[j]} in data row {k} is not a number: {_cut(cell)!r}"
+    return f"{path}: cannot read the numbers: {str(exc).splitlines()[0]}"
+
+
+def _cut(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _num(x) -> str:
+    """A value of a file as a plain number (the shortest text that reads back the same)."""
+    x = float(x)
+    return str(int(x)) if x.is_integer() and abs(x) < 1e15 else repr(x)
+
+
+def _generic_columns(path: Path, header: list[str]) -> dict[str, tuple[int, str, str]]:
     """{quantity: (column index, unit, header text)} of the generic-format columns of a header
     (a generic measured CSV has all of :data:`GENERIC_REQUIRED`). ``ValueError`` for a quantity
     with a unit soc-hil does not know, or given twice."""
@@ -235,98 +357,104 @@ def _generic_columns(header: list[str]) -> dict[str, tuple[int, str, str]]:
         unit = rest[:-1].strip()
         if unit not in GENERIC_UNITS[q]:
             raise ValueError(
-                f"column {text!r}: unit {unit!r} unknown, expected one of "
+                f"{path}: column {text!r}: unit {unit!r} unknown, expected one of "
                 f"{', '.join(GENERIC_UNITS[q])}"
             )
         if q in found:
-            raise ValueError(f"columns {found[q][2]!r} and {text!r} are both the {q}")
+            raise ValueError(f"{path}: columns {found[q][2]!r} and {text!r} are both the {q}")
         found[q] = (k, unit, text)
     return found
 
 
-def _load_generic(path: Path, cols: dict[str, tuple[int, str, str]], current_sign: str) -> Dataset:
+def _load_generic(
+    path: Path,
+    header: list[str],
+    body: str,
+    cols: dict[str, tuple[int, str, str]],
+    current_sign: str,
+) -> Dataset:
     """A generic measured CSV as a :class:`Dataset` (level from its voltage)."""
     order = [q for q in ("time", "current", "voltage", "temperature", "soc") if q in cols]
-    data = np.genfromtxt(
-        path,
-        delimiter=",",
-        skip_header=1,
-        usecols=[cols[q][0] for q in order],
-        ndmin=2,
-        encoding="utf-8-sig",
-    )
+    data = _numbers(path, header, body, [cols[q][0] for q in order])
+    raw = {q: (cols[q][2], np.ascontiguousarray(data[:, j])) for j, q in enumerate(order)}
+    soc_factor = GENERIC_UNITS["soc"][cols["soc"][1]] if "soc" in cols else 1.0
+    _check(path, raw, "time", "soc", cols["time"][1], soc_factor)
     series = {}
-    for j, q in enumerate(order):
+    for q, (_, x) in raw.items():
         unit = cols[q][1]
-        x = np.ascontiguousarray(data[:, j])
         series[q] = x + GENERIC_UNITS[q][unit] if q == "temperature" else x * GENERIC_UNITS[q][unit]
-    names = {q: cols[q][2] for q in order}
     current = series["current"] * (1.0 if current_sign == CURRENT_SIGNS[0] else -1.0)
-    series["time"] = series["time"] - series["time"][0]  # time since the first row
-    soc = series.get("soc")
-    return _measured(
-        path,
-        names,
-        series["time"],
-        current,
-        series["voltage"],
-        series["temperature"],
-        soc,
-        level="cell" if np.nanmax(series["voltage"]) <= CELL_VOLTAGE_MAX_V else "pack",
-    )
-
-
-def _measured(path, names, t, current, v, temp, soc, level: str) -> Dataset:
-    """The checks every measured file gets (module docstring); ``names``: header texts."""
-    if t.size < 2:
-        raise ValueError(f"{path}: fewer than 2 data rows")
-    cols = {"time": t, "current": current, "voltage": v, "temperature": temp}
-    if soc is not None:
-        cols["soc"] = soc
-    for q, col in cols.items():
-        bad = np.flatnonzero(~np.isfinite(col))
-        if bad.size:
-            raise ValueError(f"{path}: non-finite {names[q]} in data row {bad[0] + 1}")
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
-    if bad.size:
-        raise ValueError(
-            f"{path}: time does not increase at data row {bad[0] + 2} "
-            f"({t[bad[0]]!r} s -> {t[bad[0] + 1]!r} s)"
-        )
-    limit = MAX_STEP_FACTOR * float(np.median(steps))
-    bad = np.flatnonzero(steps > limit)
-    if bad.size:
-        raise ValueError(
-            f"{path}: a gap of {steps[bad[0]]:g} s before data row {bad[0] + 2} (more than "
-            f"{MAX_STEP_FACTOR:g} x the median step of {limit / MAX_STEP_FACTOR:g} s): "
-            "split the file there"
-        )
-    if soc is None:
-        soc = np.full(t.size, np.nan)
-    else:
-        out = np.flatnonzero((soc < -SOC_SLACK) | (soc > 1.0 + SOC_SLACK))
-        if out.size:
-            raise ValueError(
-                f"{path}: reference {names['soc']} {soc[out[0]]!r} at data row {out[0] + 1} is "
-                f"outside 0..1 by more than {SOC_SLACK}"
-            )
-        soc = np.clip(soc, 0.0, 1.0)
+    t = series["time"] - series["time"][0]  # time since the first row
+    soc = np.clip(series["soc"], 0.0, 1.0) if "soc" in series else np.full(t.size, np.nan)
+    level = "cell" if np.max(series["voltage"]) <= CELL_VOLTAGE_MAX_V else "pack"
+    v, temp = series["voltage"], series["temperature"]
     return Dataset(path.stem, t, current, current.copy(), v, temp, soc, level=level)
 
 
-def _load_lg_hg2(path: Path, header: list[str]) -> Dataset:
+def _check(
+    path: Path,
+    cols: dict[str, tuple[str, np.ndarray]],
+    time: str,
+    soc: str,
+    time_unit: str,
+    soc_factor: float,
+) -> None:
+    """The checks every file gets (module docstring), on its columns as read: ``cols`` maps a
+    key to (header text, values in the file's unit); ``time`` and ``soc`` are the keys of the
+    time and the reference (``soc`` may be missing), ``soc_factor`` turns the reference's unit
+    into a fraction. ``ValueError`` naming the file, the column and the row, values in the
+    file's own unit."""
+    first = {key: np.flatnonzero(~np.isfinite(x))[:1] for key, (_, x) in cols.items()}
+    bad = {key: int(k[0]) for key, k in first.items() if k.size}
+    if bad:
+        key = min(bad, key=bad.get)  # the first row with one, then the first column
+        name, x = cols[key]
+        raise ValueError(
+            f"{path}: non-finite {name} in data row {bad[key] + 1}: {_num(x[bad[key]])}"
+        )
+    t = cols[time][1]
+    steps = np.diff(t)
+    down = np.flatnonzero(steps <= 0)
+    if down.size:
+        k = int(down[0])
+        raise ValueError(
+            f"{path}: time does not increase at data row {k + 2} "
+            f"({_num(t[k])} {time_unit} -> {_num(t[k + 1])} {time_unit})"
+        )
+    median = float(np.median(steps))
+    gaps = np.flatnonzero(steps > MAX_STEP_FACTOR * median)
+    if gaps.size:
+        k = int(gaps[0])
+        raise ValueError(
+            f"{path}: a gap of {steps[k]:g} {time_unit} before data row {k + 2} (more than "
+            f"{MAX_STEP_FACTOR:g} x the median step of {median:g} {time_unit}): "
+            "split the file there"
+        )
+    if soc in cols:
+        name, x = cols[soc]
+        frac = x * soc_factor
+        out = np.flatnonzero((frac < -SOC_SLACK) | (frac > 1.0 + SOC_SLACK))
+        if out.size:
+            k = int(out[0])
+            raise ValueError(
+                f"{path}: reference {name} {_num(x[k])} at data row {k + 1} is outside "
+                f"0..{1.0 / soc_factor:g} by more than {SOC_SLACK / soc_factor:g}"
+            )
+
+
+def _load_lg_hg2(path: Path, header: list[str], body: str) -> Dataset:
     """A measured LG 18650HG2 drive-cycle file as a cell-level :class:`Dataset`."""
-    idx = [header.index(c) for c in LG_HG2_COLUMNS]
-    data = np.genfromtxt(
-        path, delimiter=",", skip_header=1, usecols=idx, ndmin=2, encoding="utf-8-sig"
-    )
-    t, v, i, temp, soc = (np.ascontiguousarray(data[:, k]) for k in range(5))
-    names = dict(
-        zip(("time", "voltage", "current", "temperature", "soc"), LG_HG2_COLUMNS, strict=True)
-    )
-    # the files count discharge as negative
-    return _measured(path, names, t, -i, v, temp, soc, level="cell")
+    data = _numbers(path, header, body, [header.index(c) for c in LG_HG2_COLUMNS])
+    keys = ("time", "voltage", "current", "temperature", "soc")
+    raw = {
+        q: (c, np.ascontiguousarray(data[:, k]))
+        for k, (q, c) in enumerate(zip(keys, LG_HG2_COLUMNS, strict=True))
+    }
+    _check(path, raw, "time", "soc", "s", 1.0)
+    t, v, i, temp, soc = (raw[q][1] for q in keys)
+    current = -i  # the files count discharge as negative
+    soc = np.clip(soc, 0.0, 1.0)
+    return Dataset(path.stem, t, current, current.copy(), v, temp, soc, level="cell")
 
 
 def require_reference(ds: Dataset, what: str) -> Dataset:
