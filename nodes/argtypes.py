@@ -8,17 +8,24 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
 __all__ = [
+    "ABSOLUTE_ZERO_C",
     "existing_file",
     "finite_float",
     "fraction",
     "int_at_least",
     "pace",
+    "port",
     "positive_float",
+    "temperature_C",
 ]
+
+#: absolute zero [°C]
+ABSOLUTE_ZERO_C = -273.15
 
 
 def _number(text: str, kind: type) -> float | int:
@@ -67,11 +74,50 @@ def int_at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+def temperature_C(text: str) -> float:
+    """A finite temperature [°C] above absolute zero."""
+    value = _number(text, float)
+    if value <= ABSOLUTE_ZERO_C:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not above absolute zero ({ABSOLUTE_ZERO_C:g} °C)"
+        )
+    return value
+
+
+def port(text: str) -> int:
+    """A TCP/UDP port number, 1..65535."""
+    value = _number(text, int)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number (1..65535)")
+    return value
+
+
 def existing_file(text: str) -> Path:
-    """The path of a file that exists."""
+    """The path of a readable file that exists (not a folder)."""
     path = Path(text)
-    if not path.is_file():
+    try:
+        is_dir = path.is_dir()
+        is_file = path.is_file()
+    except OSError as exc:  # e.g. a name too long
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc.strerror or exc}") from None
+    if is_dir:
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder, not a file")
+    if not is_file:
+        if path.exists():
+            raise argparse.ArgumentTypeError(f"{text!r} is not a regular file")
+        parent = path.parent
+        if parent.is_dir() and not os.access(parent, os.X_OK):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: permission denied (folder {str(parent)!r})"
+            )
         raise argparse.ArgumentTypeError(f"{text!r}: no such file")
+    try:
+        with path.open("rb"):
+            pass
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: cannot be read: {(exc.strerror or str(exc)).lower()}"
+        ) from None
     return path
 
 

@@ -3,17 +3,23 @@
 Each sub-command module exposes ``configure(parser)`` (adds its arguments) and ``run(args) -> int``.
 Importing lazily keeps an estimator host free of torch and start-up fast. Arguments are checked
 by their argparse types (``nodes.argtypes``); a sub-command reports any other mistake of the
-user as a ``UserError`` (one line naming the value, exit 2). Every other exception is a bug
-and shows its traceback.
+user as a ``UserError`` (one line naming the value, exit 2). An ``OSError`` of one of the user's
+paths (a path of the arguments, in or above it, or relative to the current folder: permission
+denied, read-only file system, no such file, a folder where a file belongs, ...) is reported
+alike (``<what>: <path>``). Every other exception is a bug and shows its traceback;
+``SOC_HIL_DEBUG=1`` shows the traceback of user mistakes too.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import os
+import re
 import sys
+from pathlib import Path
 
 from nodes.errors import UserError
 
@@ -64,15 +70,99 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
             p.description = (mod.__doc__ or help_text).strip()
             p.formatter_class = argparse.RawDescriptionHelpFormatter
             mod.configure(p)
-            p.set_defaults(_run=mod.run)
+            p.set_defaults(_run=mod.run, _parser=p)
     return parser
 
 
+#: a value that starts with "-" and a digit or ".", which argparse takes for a number only in
+#: the forms -5 and -.5 / -5.5 (so -5x, -1e3 would be taken for an option)
+_DASH_VALUE = re.compile(r"-\.?\d")
+_ARGPARSE_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$")
+
+
+def join_dash_values(argv: list[str]) -> list[str]:
+    """``argv`` with ``--opt -5x`` written as ``--opt=-5x``, so argparse hands a value like
+    -5x or -1e3 to the option's type (which names it) instead of reporting "expected one
+    argument"; values argparse reads as numbers, and everything after ``--``, stay as they are."""
+    out: list[str] = []
+    k = 0
+    while k < len(argv):
+        a = argv[k]
+        if a == "--":
+            out.extend(argv[k:])
+            break
+        nxt = argv[k + 1] if k + 1 < len(argv) else None
+        if (
+            a.startswith("--")
+            and "=" not in a
+            and nxt is not None
+            and _DASH_VALUE.match(nxt)
+            and not _ARGPARSE_NUMBER.match(nxt)
+        ):
+            out.append(f"{a}={nxt}")
+            k += 2
+            continue
+        out.append(a)
+        k += 1
+    return out
+
+
+#: errno values of a path the user gave that cannot be used as asked
+_PATH_ERRNOS = {
+    errno.EACCES,
+    errno.EPERM,
+    errno.EEXIST,
+    errno.EISDIR,
+    errno.ENOTDIR,
+    errno.ENOENT,
+    errno.EROFS,
+    errno.ENAMETOOLONG,
+}
+
+
+def _arg_paths(args: argparse.Namespace) -> list[Path]:
+    """The absolute paths of the argument values that are text or paths."""
+    out = []
+    for key, value in vars(args).items():
+        if key.startswith("_"):
+            continue
+        for v in value if isinstance(value, list | tuple) else [value]:
+            if isinstance(v, str | os.PathLike) and str(v):
+                out.append(Path(os.path.abspath(v)))
+    return out
+
+
+def user_path_error(exc: OSError, args: argparse.Namespace) -> str | None:
+    """``<what>: <path>`` if ``exc`` is about one of the user's paths (relative to the current
+    folder, or a path of the arguments, in or above it), else None (a bug)."""
+    if exc.errno not in _PATH_ERRNOS or exc.filename is None:
+        return None
+    name = os.fsdecode(exc.filename) if isinstance(exc.filename, bytes | str) else None
+    if not name:
+        return None
+    if os.path.isabs(name):
+        path = Path(os.path.abspath(name))
+        given = _arg_paths(args)
+        if not any(path == g or g in path.parents or path in g.parents for g in given):
+            return None
+    what = exc.strerror or type(exc).__name__
+    return f"{what}: {name}"
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = join_dash_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv)
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            # named by the sub-command's parser when they follow the sub-command
+            sub = getattr(args, "_parser", None)
+            command = getattr(args, "command", None)
+            at = argv.index(command) if command in argv else len(argv)
+            after = all(k > at for k, a in enumerate(argv) if a in extra)
+            (sub if sub is not None and after else parser).error(
+                f"unrecognized arguments: {' '.join(extra)}"
+            )
     except SystemExit as exc:  # --help, or a bad argument that argparse already named
         return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(
@@ -88,6 +178,12 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("SOC_HIL_DEBUG"):
             raise
         print(f"soc-hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a path of the user's that cannot be read or written
+        message = user_path_error(exc, args)
+        if message is None or os.environ.get("SOC_HIL_DEBUG"):
+            raise
+        print(f"soc-hil {args.command}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -23,7 +23,16 @@ from nodes.dataset import (
 )
 from nodes.errors import UserError
 
-__all__ = ["add_data_args", "read_data"]
+__all__ = ["add_data_args", "check_data_flags", "os_error_text", "read_data"]
+
+
+class _GivenAction(argparse.Action):
+    """Stores the value and records that the flag was given (``args._given_<dest>``), for a flag
+    whose default is a value (so that one that only applies with another flag can be refused)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"_given_{self.dest}", option_string)
 
 
 def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True, scale: bool = True) -> None:
@@ -49,6 +58,7 @@ def add_data_args(parser: argparse.ArgumentParser, sensor: bool = True, scale: b
             "--cell-capacity-Ah",
             type=positive_float,
             default=CELL_CAPACITY_AH,
+            action=_GivenAction,
             metavar="Q",
             help=f"cell capacity of --scale-to [Ah] (default {CELL_CAPACITY_AH:g}, the LG "
             "18650HG2's C/20 capacity at 25 degC)",
@@ -77,13 +87,17 @@ def read_data(
     level: str | None = None,
     path=None,
     flag: str = "--data",
+    reference: bool = True,
 ) -> Dataset:
     """The data file of ``args.data`` (or ``path``) with the flags of :func:`add_data_args`
-    applied; ``level``: the level ``what`` runs at (None: any). ``UserError`` naming ``flag``
-    and the problem."""
+    applied; ``level``: the level ``what`` runs at (None: any); ``reference``: the file must
+    hold a reference SOC. ``UserError`` naming ``flag`` and the problem."""
+    check_data_flags(args)
     path = args.data if path is None else path
     try:
-        ds = require_reference(load_csv(path, args.current_sign), what)
+        ds = load_csv(path, args.current_sign)
+        if reference:
+            ds = require_reference(ds, what)
         if getattr(args, "scale_to", None) is not None:
             ds = to_level(ds, args.scale_to, args.cell_capacity_Ah)
         if level is not None:
@@ -91,6 +105,26 @@ def read_data(
         ds = with_current_error(
             ds, getattr(args, "current_offset_A", 0.0), getattr(args, "current_gain", 1.0)
         )
-    except (ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         raise UserError(f"bad {flag}: {exc}") from None
+    except OSError as exc:  # missing, unreadable, a folder, ...
+        raise UserError(f"bad {flag}: {os_error_text(exc)}") from None
     return ds
+
+
+def check_data_flags(args: argparse.Namespace) -> None:
+    """``UserError`` for a flag of :func:`add_data_args` that the others make pointless:
+    --cell-capacity-Ah without --scale-to."""
+    given = getattr(args, "_given_cell_capacity_Ah", None)
+    if given and getattr(args, "scale_to", None) is None:
+        raise UserError(
+            f"{given} {args.cell_capacity_Ah:g} applies to --scale-to only (the cell capacity "
+            "by which a file is moved to another level)"
+        )
+
+
+def os_error_text(exc: OSError) -> str:
+    """``<what>: <path>`` of an ``OSError`` (its own message if it names no file)."""
+    if exc.strerror and exc.filename is not None:
+        return f"{exc.strerror}: {exc.filename}"
+    return str(exc)

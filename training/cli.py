@@ -187,6 +187,60 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_data_args(parser, sensor=False, scale=False)
 
 
+#: the methods each method-specific flag applies to (the TRAIN_OPTIONS by their help's prefix)
+_OBSERVER = ("observer", "closed-loop")
+METHOD_FLAGS: dict[str, tuple[str, ...]] = {
+    **{
+        key: ("structured",) for key, _f, _k, text in TRAIN_OPTIONS if text.startswith("structured")
+    },
+    **{key: _OBSERVER for key, _f, _k, text in TRAIN_OPTIONS if text.startswith("observer")},
+    "closed_loop_epochs": ("closed-loop",),
+}
+
+
+def check_method_flags(args: argparse.Namespace) -> None:
+    """``UserError`` naming a flag that --method (or the data) does not use."""
+    flags = {key: flag for key, flag, _k, _t in TRAIN_OPTIONS}
+    flags["closed_loop_epochs"] = "--closed-loop-epochs"
+    for key, methods in METHOD_FLAGS.items():
+        value = getattr(args, key)
+        if value is not None and args.method not in methods:
+            raise UserError(
+                f"{flags[key]} {value:g} does not go with --method {args.method}: it applies to "
+                f"--method {' and '.join(methods)} only"
+            )
+    if args.starts != 1 and args.method == "open-loop":
+        raise UserError(
+            f"--starts {args.starts} does not go with --method open-loop: it fits from one start"
+        )
+    if args.jacobian != "analytic" and args.method == "structured":
+        raise UserError(
+            f"--jacobian {args.jacobian} does not go with --method structured: it applies to the "
+            "teacher-forced methods (open-loop, observer, closed-loop) only"
+        )
+    if args.augment_rc and (args.method == "open-loop" or args.no_temperature):
+        why = "--method open-loop" if args.method == "open-loop" else "--no-temperature"
+        raise UserError(
+            f"--augment-rc does not go with {why}: there are no temperature-augmented copies"
+        )
+
+
+def check_out(path: Path) -> None:
+    """``UserError`` naming --out if the artifact could not be written there (checked before
+    the training, which takes minutes): a folder, or below a file or a folder not writable."""
+    if path.is_dir():
+        raise UserError(f"bad --out {str(path)!r}: a folder, not a file")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:  # save_model makes the missing ones
+        folder = folder.parent
+    if not folder.is_dir():
+        raise UserError(f"bad --out {str(path)!r}: {str(folder)!r} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"bad --out {str(path)!r}: the folder {str(folder)!r} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UserError(f"bad --out {str(path)!r}: the file is not writable")
+
+
 def train_command(args: argparse.Namespace) -> str:
     """The ``soc-hil train`` command that reproduces the model: every option that shapes it
     (defaults left out; --out, --no-progress and -v do not shape it)."""
@@ -224,24 +278,23 @@ def train_command(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from nodes.dataset import load_csv, require_reference
+    from nodes.datainput import read_data
     from nodes.estimator.artifact import save_model
     from nodes.estimator.narx import layout_architecture
     from training.measured import MeasuredConfig, train_measured
     from training.train import Record, TrainConfig, file_sha256, train_narx
 
+    check_method_flags(args)
+    check_out(args.out)
     for path in args.data:
-        if not path.is_file():
+        if path.is_dir():
+            raise UserError(f"bad --data {str(path)!r}: a folder, not a file")
+        if not path.exists():
             raise UserError(
                 f"training data not found: {path} (create it with: soc-hil datasets --out data)"
             )
     torch.set_num_threads(args.threads)
-    dss = []
-    for path in args.data:
-        try:
-            dss.append(require_reference(load_csv(path, args.current_sign), "soc-hil train"))
-        except ValueError as exc:
-            raise UserError(f"bad --data: {exc}") from None
+    dss = [read_data(args, "soc-hil train", path=path) for path in args.data]
     levels = {d.level for d in dss}
     cell = levels == {"cell"}
     if not cell and len(dss) > 1:

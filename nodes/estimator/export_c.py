@@ -19,6 +19,10 @@ The numbers follow the Python runtime operation by operation (within 1e-9 over t
 docs/estimators.md, "Generated C"). --model takes a NARX artifact (shipped name or path) or
 coulomb (with --level and --capacity-Ah); the EKF has no C generator.
 
+--bench-data reads any file `soc-hil evaluate --data` reads (dataset CSV, measured LG HG2 drive
+cycle, generic measured CSV), checked before anything is written: it must be of the model's
+level (a cell model steps over a cell file), or be moved there with --scale-to.
+
 Examples:
   soc-hil export-c --model layout2 --out build/c_layout2
   soc-hil export-c --model lg_hg2_layout1 --out build/c_cell1 --bench-data my_cycle.csv
@@ -36,6 +40,7 @@ import subprocess
 from pathlib import Path
 
 from nodes.argtypes import existing_file, positive_float
+from nodes.datainput import add_data_args
 from nodes.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -55,8 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--level",
         choices=LEVELS,
-        default="pack",
-        help="coulomb only: pack (25 Ah nominal) or cell (3 Ah nominal) (default pack)",
+        default=None,
+        help="coulomb only: pack (25 Ah nominal) or cell (3 Ah nominal) (default pack; a NARX "
+        "artifact has its own level)",
     )
     parser.add_argument(
         "--capacity-Ah",
@@ -74,8 +80,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=existing_file,
         default=None,
         metavar="CSV",
-        help="step over this CSV's inputs for the step cost (default: synthetic inputs)",
+        help="step over this file's inputs for the step cost: a dataset CSV or a measured file "
+        "(LG HG2 or generic measured CSV) of the model's level (default: synthetic inputs)",
     )
+    add_data_args(parser, sensor=False)
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
 
 
@@ -159,6 +167,60 @@ def code_bytes(out_dir: Path, cc: str) -> int | None:
     return None
 
 
+def check_level(spec: str, level: str | None, est) -> None:
+    """``UserError`` for a --level that is not the estimator's: a NARX artifact has its own."""
+    if level is not None and spec != "coulomb" and level != est.level:
+        raise UserError(
+            f"--level {level} does not go with --model {spec}: it applies to --model coulomb "
+            f"only; {est.model_id} is a {est.level}-level artifact"
+        )
+
+
+def read_bench_data(args: argparse.Namespace, est):
+    """The --bench-data file read as ``soc-hil evaluate --data`` reads it, at ``est``'s level
+    (``UserError`` naming --bench-data otherwise); None without --bench-data."""
+    from nodes.datainput import read_data
+
+    if args.bench_data is None:
+        given = [
+            f"{flag} {value}"
+            for flag, value in (
+                ("--current-sign", args.current_sign),
+                ("--scale-to", args.scale_to),
+            )
+            if value is not None
+        ]
+        if getattr(args, "_given_cell_capacity_Ah", None):
+            given.append(f"--cell-capacity-Ah {args.cell_capacity_Ah:g}")
+        if given:
+            raise UserError(f"{given[0]} applies to --bench-data only")
+        return None
+    if args.no_build:
+        raise UserError("--bench-data does not go with --no-build: nothing is built to step")
+    return read_data(
+        args,
+        f"model {est.model_id}",
+        level=est.level,
+        path=args.bench_data,
+        flag="--bench-data",
+        reference=False,
+    )
+
+
+def write_bench_csv(ds, path: Path) -> Path:
+    """``ds``'s inputs as the program's --bench reads them (time_s, dt_s, current_A, voltage_V,
+    temperature_C; floats as their shortest round-trip repr)."""
+    from nodes.dataset import sample_dt_s
+
+    cols = [ds.time_s, sample_dt_s(ds.time_s), ds.current_A, ds.voltage_V, ds.temperature_C]
+    rows = zip(*(c.tolist() for c in cols), strict=True)
+    text = "time_s,dt_s,current_A,voltage_V,temperature_C\n" + "".join(
+        ",".join(map(repr, r)) + "\n" for r in rows
+    )
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
 def bench(program: Path, data: Path | None = None, repeat: int = 20) -> dict:
     """Run ``program --bench``: ns_per_step (best of ``repeat`` passes), state_bytes,
     const_bytes, steps."""
@@ -170,7 +232,9 @@ def bench(program: Path, data: Path | None = None, repeat: int = 20) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    est = build_estimator(args.model, args.level, args.capacity_Ah)
+    est = build_estimator(args.model, args.level or "pack", args.capacity_Ah)
+    check_level(args.model, args.level, est)
+    bench_ds = read_bench_data(args, est)
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"bad --out {str(out_dir)!r}: not a folder")
@@ -185,12 +249,19 @@ def run(args: argparse.Namespace) -> int:
             )
         program = build(out_dir, cc)
         result["program"] = str(program)
-        result.update(bench(program, args.bench_data))
-        result["code_bytes"] = code_bytes(out_dir, cc)
-        if "narx" in (out_dir / "soc_estimator.h").read_text():
-            fast = build(out_dir, cc, fast_tanh=True)
-            result["program_fast"] = str(fast)
-            result["ns_per_step_fast"] = bench(fast, args.bench_data)["ns_per_step"]
+        data = None
+        if bench_ds is not None:  # the inputs as the program reads them, removed afterwards
+            data = write_bench_csv(bench_ds, out_dir.resolve() / ".bench_data.csv")
+        try:
+            result.update(bench(program, data))
+            result["code_bytes"] = code_bytes(out_dir, cc)
+            if "narx" in (out_dir / "soc_estimator.h").read_text():
+                fast = build(out_dir, cc, fast_tanh=True)
+                result["program_fast"] = str(fast)
+                result["ns_per_step_fast"] = bench(fast, data)["ns_per_step"]
+        finally:
+            if data is not None:
+                data.unlink(missing_ok=True)
     if args.json:
         print(json.dumps(result))
         return 0

@@ -11,11 +11,28 @@ from __future__ import annotations
 import math
 
 from nodes.dataset import Dataset, sample_dt_s
+from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator, run_offline
 from nodes.estimator.narx import NarxEstimator, loop_diagnostics
 from nodes.metrics import recovery_time_s, soc_metrics
 
-__all__ = ["evaluate", "estimate_series"]
+__all__ = ["ToleranceError", "check_tolerance", "evaluate", "estimate_series"]
+
+
+class ToleranceError(UserError, ValueError):
+    """A recovery tolerance outside 0 < tolerance < 1: a ``ValueError`` of :func:`evaluate`,
+    which the command line reports as the user's mistake (``soc-hil evaluate --tolerance``)."""
+
+
+def check_tolerance(tolerance: float) -> float:
+    """``tolerance`` if it is an error band of SOC, a fraction in 0 < tolerance < 1;
+    :class:`ToleranceError` naming it otherwise."""
+    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and 0 < tolerance < 1):
+        raise ToleranceError(
+            f"bad --tolerance {tolerance!r}: the error band is a fraction of SOC, "
+            "0 < tolerance < 1 (0.02 = 2 %)"
+        )
+    return float(tolerance)
 
 
 def estimate_series(spec: str | Estimator, ds: Dataset, initial_soc: float | None = None):
@@ -45,9 +62,9 @@ def evaluate(
     """Metrics of estimator ``spec`` over ``ds``, started from ``initial_soc`` (default: the
     first reference SOC). Keys: mspe, mape, rmse, mae, samples, model, model_id, data,
     initial_soc, initial_error, recovery_s (None: never), tolerance; loop_* for a NARX;
-    with ``keep_series``, ``soc_estimate``: the estimates, shape (n,)."""
-    if not (math.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(f"tolerance must be a positive number, got {tolerance!r}")
+    with ``keep_series``, ``soc_estimate``: the estimates, shape (n,). :class:`ToleranceError`
+    (a ``ValueError``) for a ``tolerance`` outside 0 < tolerance < 1."""
+    tolerance = check_tolerance(tolerance)
     soc0 = float(ds.soc[0]) if initial_soc is None else float(initial_soc)
     est, soc_est = estimate_series(spec, ds, soc0)
     out = soc_metrics(ds.soc, soc_est)

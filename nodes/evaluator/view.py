@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from nodes import paths
-from nodes.argtypes import int_at_least
+from nodes.argtypes import port
 from nodes.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -152,11 +152,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--bind", default="127.0.0.1", help="--web: address to listen on (default 127.0.0.1)"
     )
     parser.add_argument(
-        "--web-port", type=int_at_least(1), default=9090, help="--web: HTTP port (default 9090)"
+        "--web-port", type=port, default=9090, help="--web: HTTP port (default 9090)"
     )
     parser.add_argument(
         "--grpc-port",
-        type=int_at_least(1),
+        type=port,
         default=9876,
         help="--web: port of the viewer's data proxy (default 9876)",
     )

@@ -433,8 +433,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--strategy",
         choices=("cd", "cs"),
-        default="cs",
-        help="--cycle energy management: charge-depleting or charge-sustaining",
+        default=None,
+        help="--cycle energy management: charge-depleting or charge-sustaining (default cs)",
     )
     parser.add_argument(
         "--soc0",
@@ -444,7 +444,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="--cycle: true initial SOC of the pack (default: the strategy's)",
     )
     parser.add_argument(
-        "--seed", type=int_at_least(0), default=0, help="--cycle: sensor-error seed"
+        "--seed", type=int_at_least(0), default=None, help="--cycle: sensor-error seed (default 0)"
     )
     parser.add_argument(
         "--pace",
@@ -507,7 +507,37 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_transport_args(parser)
 
 
+def check_source_flags(args: argparse.Namespace) -> None:
+    """``UserError`` naming a flag that the source (--data or --cycle) does not use."""
+    unused: list[str] = []
+    if args.data:
+        src = "--data"
+        why = "it applies to --cycle only (a data file brings its own SOC and sensor errors)"
+        if args.strategy is not None:
+            unused.append(f"--strategy {args.strategy}")
+        if args.soc0 is not None:
+            unused.append(f"--soc0 {args.soc0:g}")
+        if args.seed is not None:
+            unused.append(f"--seed {args.seed}")
+    else:
+        src = "--cycle"
+        why = "it applies to --data only (--cycle simulates the pack, with --seed's sensor errors)"
+        if args.current_sign is not None:
+            unused.append(f"--current-sign {args.current_sign}")
+        if args.scale_to is not None:
+            unused.append(f"--scale-to {args.scale_to}")
+        if getattr(args, "_given_cell_capacity_Ah", None):
+            unused.append(f"--cell-capacity-Ah {args.cell_capacity_Ah:g}")
+        if args.current_offset_A != 0.0:
+            unused.append(f"--current-offset-A {args.current_offset_A:g}")
+        if args.current_gain != 1.0:
+            unused.append(f"--current-gain {args.current_gain:g}")
+    if unused:
+        raise UserError(f"{unused[0]} does not go with {src}: {why}")
+
+
 def _run_from_args(args: argparse.Namespace) -> Dataset:
+    check_source_flags(args)
     if args.data:
         return read_data(args, "soc-hil plant").head(args.limit)
     from nodes.plant.cycles import CYCLE_NAMES
@@ -516,7 +546,11 @@ def _run_from_args(args: argparse.Namespace) -> Dataset:
     if args.cycle not in CYCLE_NAMES:
         raise UserError(f"bad --cycle {args.cycle!r}: known cycles are {', '.join(CYCLE_NAMES)}")
     return run_from_cycle(
-        args.cycle, args.strategy, soc0=args.soc0, seed=args.seed, limit=args.limit
+        args.cycle,
+        args.strategy or "cs",
+        soc0=args.soc0,
+        seed=0 if args.seed is None else args.seed,
+        limit=args.limit,
     )
 
 
@@ -538,6 +572,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             expect_evaluator=not args.without_evaluator,
         )
+        stats["streams"] = transport.stats()  # per stream: received, rejected, ...
     log.info("plant done: %s", json.dumps(stats))
     if args.stats_json:
         Path(args.stats_json).write_text(json.dumps(stats, indent=2) + "\n")

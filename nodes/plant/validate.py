@@ -116,7 +116,7 @@ def figure(result: dict, path: Path) -> Path:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from nodes.argtypes import existing_file
+    from nodes.argtypes import existing_file, temperature_C
 
     parser.add_argument(
         "--data",
@@ -127,17 +127,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--ambient-C",
-        type=float,
+        type=temperature_C,
         default=None,
         metavar="T",
         help="ambient (chamber) temperature [°C] (default: the first measured temperature)",
     )
-    parser.add_argument(
+    fig = parser.add_mutually_exclusive_group()
+    fig.add_argument(
         "--figure",
         type=Path,
         default=None,
         metavar="PNG",
-        help="where to draw measured vs model (default: <data>_plant.png in "
+        help="where to draw measured vs model, a .png file (default: <data>_plant.png in "
         "the current folder; needs matplotlib)",
     )
     parser.add_argument(
@@ -147,7 +148,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="thermal model: identified from the measured cell (default) or "
         "the paper's Table 1 (279 K/W, 2000 s)",
     )
-    parser.add_argument("--no-figure", action="store_true", help="no figure")
+    fig.add_argument("--no-figure", action="store_true", help="no figure")
     add_data_args(parser, sensor=False, scale=False)
     parser.add_argument(
         "--json",
@@ -157,18 +158,44 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def figure_path(args: argparse.Namespace) -> Path | None:
+    """Where the figure goes (None: --no-figure), checked before the work: a .png file in a
+    folder that exists and may be written (``UserError`` naming --figure otherwise)."""
+    import os
+
+    from nodes.errors import UserError
+
+    if args.no_figure:
+        return None
+    path = args.figure or Path(f"{Path(args.data).stem}_plant.png")
+    what = f"bad --figure {str(path)!r}" if args.figure else f"cannot write the figure {path}"
+    if path.suffix.lower() != ".png":
+        raise UserError(f"{what}: expected a .png file")
+    folder = path.parent
+    if not folder.is_dir():
+        raise UserError(f"{what}: no folder {str(folder)!r}")
+    if path.is_dir():
+        raise UserError(f"{what}: is a folder")
+    hint = "" if args.figure else " (pass --figure PNG or --no-figure)"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"{what}: the folder {str(folder)!r} is not writable{hint}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UserError(f"{what}: the file is not writable{hint}")
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
     from nodes.datainput import read_data
 
+    path = figure_path(args)
     ds = read_data(args, "soc-hil validate-plant")
     from nodes.plant.pack import default_pack_params
 
     res = validate_plant(ds, default_pack_params(thermal=args.thermal), ambient_C=args.ambient_C)
     series = res.pop("series")
-    if not args.no_figure:
-        path = args.figure or Path(f"{Path(args.data).stem}_plant.png")
+    if path is not None:
         try:
             res["figure"] = str(figure({**res, "series": series}, path))
         except ImportError:
