@@ -9,6 +9,7 @@ estimator sees (never to the reference).
 from __future__ import annotations
 
 import argparse
+import logging
 
 from nodes.argtypes import finite_float, positive_float
 from nodes.dataset import (
@@ -23,7 +24,9 @@ from nodes.dataset import (
 )
 from nodes.errors import UserError
 
-__all__ = ["add_data_args", "check_data_flags", "os_error_text", "read_data"]
+log = logging.getLogger(__name__)
+
+__all__ = ["add_data_args", "check_data_flags", "os_error_text", "read_data", "warn_coverage"]
 
 
 class _GivenAction(argparse.Action):
@@ -128,3 +131,18 @@ def os_error_text(exc: OSError) -> str:
     if exc.strerror and exc.filename is not None:
         return f"{exc.strerror}: {exc.filename}"
     return str(exc)
+
+
+def warn_coverage(est, ds) -> None:
+    """Log what of `ds` lies outside what NARX estimator `est` was trained on (a warning, not an
+    error: the run is still a valid test, of extrapolation)."""
+    model = getattr(est, "model", None)
+    if model is None:
+        return
+    from nodes.dataset import sample_dt_s
+    from nodes.estimator.narx import input_coverage
+
+    for line in input_coverage(
+        model, ds.current_A, ds.voltage_V, ds.temperature_C, sample_dt_s(ds.time_s)
+    ):
+        log.warning("%s on %s: %s: its estimates there extrapolate", est.model_id, ds.name, line)

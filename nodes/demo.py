@@ -37,7 +37,7 @@ from pathlib import Path
 
 from nodes import paths
 from nodes.argtypes import int_at_least, pace
-from nodes.datainput import add_data_args, read_data
+from nodes.datainput import add_data_args, read_data, warn_coverage
 from nodes.errors import UserError
 from nodes.evaluator.report import text_table5, write_report
 from nodes.evaluator.summary import load_summary, write_summary
@@ -170,21 +170,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="run the peers with --low-latency (PM QoS; needs root)",
     )
     add_data_args(parser)
-
-
-def warn_coverage(est, ds) -> None:
-    """Log what of `ds` lies outside what NARX estimator `est` was trained on (a warning, not an
-    error: the run is still a valid test, of extrapolation)."""
-    model = getattr(est, "model", None)
-    if model is None:
-        return
-    from nodes.dataset import sample_dt_s
-    from nodes.estimator.narx import input_coverage
-
-    for line in input_coverage(
-        model, ds.current_A, ds.voltage_V, ds.temperature_C, sample_dt_s(ds.time_s)
-    ):
-        log.warning("%s on %s: %s: its estimates there extrapolate", est.model_id, ds.name, line)
 
 
 def check_levels(args: argparse.Namespace, files: dict[str, Path]) -> list[str]:

@@ -79,7 +79,7 @@ def test_validate_plant_ambient_must_be_a_temperature(value, message, capsys):
 
 def test_evaluate_tolerance_is_a_fraction(capsys):
     argv = ["evaluate", "--model", "coulomb", "--data", str(MEASURED), "--tolerance", "5"]
-    fails(argv, capsys, "--tolerance", "5", one_line=True)
+    fails(argv, capsys, "--tolerance", "'5'", "between 0 and 1")  # refused by its type
 
 
 def test_the_library_refuses_a_tolerance_as_a_value_error():

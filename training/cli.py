@@ -227,18 +227,8 @@ def check_method_flags(args: argparse.Namespace) -> None:
 
 def check_out(path: Path) -> None:
     """``UserError`` naming --out if the artifact could not be written there (checked before
-    the training, which takes minutes): a folder, or below a file or a folder not writable."""
-    if path.is_dir():
-        raise UserError(f"bad --out {str(path)!r}: a folder, not a file")
-    folder = path.parent
-    while not folder.exists() and folder != folder.parent:  # save_model makes the missing ones
-        folder = folder.parent
-    if not folder.is_dir():
-        raise UserError(f"bad --out {str(path)!r}: {str(folder)!r} is not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"bad --out {str(path)!r}: the folder {str(folder)!r} is not writable")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise UserError(f"bad --out {str(path)!r}: the file is not writable")
+    the training, which takes minutes; save_model makes missing folders)."""
+    paths.check_output_file(path, f"bad --out {str(path)!r}", make_folders=True)
 
 
 def train_command(args: argparse.Namespace) -> str:

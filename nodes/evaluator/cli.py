@@ -29,9 +29,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from nodes.argtypes import existing_file, fraction, positive_float
-from nodes.datainput import add_data_args, read_data
+from nodes.argtypes import existing_file, fraction, open_fraction
+from nodes.datainput import add_data_args, read_data, warn_coverage
 from nodes.errors import UserError
+from nodes.paths import check_output_file
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -59,7 +60,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--tolerance",
-        type=positive_float,
+        type=open_fraction,
         default=0.02,
         metavar="X",
         help="error band [fraction] of the recovery time (default 0.02)",
@@ -89,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"bad --model {args.model!r}: {exc}") from None
     if est.level != ds.level:
         ds = read_data(args, f"model {est.model_id}", level=est.level)
+    warn_coverage(est, ds)
+    if args.estimates_out:  # before the work: a folder that is not there fails at once
+        check_output_file(args.estimates_out, f"bad --estimates-out {args.estimates_out!r}")
     # anything raised from here on is not the user's mistake
     res = evaluate(est, ds, args.initial_soc, args.tolerance, keep_series=True)
     soc = res.pop("soc_estimate")

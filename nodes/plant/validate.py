@@ -161,27 +161,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def figure_path(args: argparse.Namespace) -> Path | None:
     """Where the figure goes (None: --no-figure), checked before the work: a .png file in a
     folder that exists and may be written (``UserError`` naming --figure otherwise)."""
-    import os
-
-    from nodes.errors import UserError
+    from nodes.paths import check_output_file
 
     if args.no_figure:
         return None
     path = args.figure or Path(f"{Path(args.data).stem}_plant.png")
     what = f"bad --figure {str(path)!r}" if args.figure else f"cannot write the figure {path}"
-    if path.suffix.lower() != ".png":
-        raise UserError(f"{what}: expected a .png file")
-    folder = path.parent
-    if not folder.is_dir():
-        raise UserError(f"{what}: no folder {str(folder)!r}")
-    if path.is_dir():
-        raise UserError(f"{what}: is a folder")
     hint = "" if args.figure else " (pass --figure PNG or --no-figure)"
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"{what}: the folder {str(folder)!r} is not writable{hint}")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise UserError(f"{what}: the file is not writable{hint}")
-    return path
+    return check_output_file(path, what, suffix=".png", hint=hint)
 
 
 def run(args: argparse.Namespace) -> int:
