@@ -416,3 +416,28 @@ def test_unreadable_files_and_read_only_folders(unprivileged, locked, tmp_path):
         assert err.strip().splitlines()[-1] == line
         for name in names:
             assert name.lower() in line.lower(), (argv, line)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("role", ["estimator", "evaluator"])
+def test_a_udp_port_in_use_is_one_line(role, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from nodes.transport import free_udp_port_base
+    from nodes.transport.cli import UDP_PORT_OFFSETS
+
+    base = free_udp_port_base()
+    args = ["--no-state"] if role == "estimator" else ["--out", str(tmp_path / "run")]
+    port = base + UDP_PORT_OFFSETS[(role, "measurement")]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", port))  # the role's measurement port
+        proc = subprocess.run(
+            [sys.executable, "-m", "nodes.cli", role, "--transport", "udp",
+             "--udp-port-base", str(base), *args],
+            capture_output=True, text=True, timeout=50,
+        )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert f"cannot bind UDP measurement socket to 127.0.0.1:{port}" in proc.stderr.splitlines()[-1]

@@ -171,6 +171,39 @@ def test_replay_errors_name_the_problem(programs, tmp_path):
     assert proc.returncode == 2 and "no column temperature_C" in proc.stderr
     proc = subprocess.run([str(programs["layout2"]), "--frobnicate", "1"], capture_output=True)
     assert proc.returncode == 2 and b"unknown option --frobnicate" in proc.stderr
+    proc = subprocess.run([str(programs["layout2"]), "--frobnicate"], capture_output=True)
+    assert proc.returncode == 2 and b"unknown option --frobnicate" in proc.stderr
+    head = "time_s,current_A,voltage_V,temperature_C,soc,dt_s\n"
+    for rows, needle in (
+        ("", "has no data rows"),  # was a crash
+        ("0.1,1,50,25,0.8,0.1\n0.2,nan,50,25,0.8,0.1\n", "row 2: current_A is not finite"),
+        ("0.1,1,50,25,0.8,0.1\n0.1,1,50,25,0.8,0.1\n", "row 2: time_s does not increase"),
+        ("0.1,1,50,25,0.8,0.1\n0.2,1,50,25,0.8,0\n", "row 2: dt_s must be > 0"),
+        ("0.1,1,3.7,25,0.8,0.1\n0.2,1,3.7,25,0.8,0.1\n", "a cell-level file and model layout2"),
+    ):
+        bad.write_text(head + rows)
+        for mode in ("--replay", "--bench"):
+            proc = subprocess.run(
+                [str(programs["layout2"]), mode, str(bad)], capture_output=True, text=True
+            )
+            assert proc.returncode == 2 and needle in proc.stderr, (rows, proc.stderr)
+    for flag, value in (("--runs", "1.5"), ("--runs", "1e30"), ("--udp-port-base", "47100.9"),
+                        ("--rig", "a/b")):  # fmt: skip
+        proc = subprocess.run([str(programs["layout2"]), flag, value], capture_output=True)
+        assert proc.returncode == 2 and f"bad {flag} {value}".encode() in proc.stderr
+
+
+def test_replay_reads_columns_by_position_with_an_unnamed_index(programs, dataset_dir, tmp_path):
+    """A CSV written with an index column (pandas' to_csv): the header starts with an empty
+    name, and every column is found where it is."""
+    rows = (dataset_dir / "test_a.csv").read_text().splitlines()[:501]
+    indexed = tmp_path / "indexed.csv"
+    indexed.write_text("\n".join(f"{'' if k == 0 else k - 1},{r}" for k, r in enumerate(rows)))
+    plain = tmp_path / "plain.csv"
+    plain.write_text("\n".join(rows) + "\n")
+    np.testing.assert_array_equal(
+        replay(programs["layout2"], indexed), replay(programs["layout2"], plain)
+    )
 
 
 # --- the wire decoder --------------------------------------------------------------------------

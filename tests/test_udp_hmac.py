@@ -228,3 +228,17 @@ def test_lockstep_rig_over_udp_with_keys_on_all_three_peers(dataset_dir, tmp_pat
     assert sent[0] > 100
     logs_text = "".join(Path(p.log_path).read_text() for p in peers)
     assert "missing or wrong tag" in logs_text  # the receivers said why they dropped them
+
+
+@pytest.mark.parametrize("plant_key", [KEY, b"w" * 32], ids=["same key", "wrong key"])
+def test_a_plant_without_evaluator_waits_for_one_listener_that_answers(udp_base, plant_key):
+    """Without an evaluator the plant's probe needs one answer of the measurement stream's
+    listeners (the estimator), not all: a peer with the wrong key still never answers."""
+    anyone = {"measurement": [Addr("127.0.0.1", 0)]}  # accepted sources: any port
+    estimator = UdpTransport({"measurement": Addr("127.0.0.1", udp_base)}, anyone, key=KEY)
+    silent = Addr("127.0.0.1", udp_base + 13)  # an evaluator's port, nobody there
+    peers = {"measurement": [Addr("127.0.0.1", udp_base), silent]}
+    with estimator, UdpTransport({}, peers, key=plant_key) as plant:
+        estimator.subscribe("measurement", lambda payload: None)
+        assert plant.wait_for_subscribers("measurement", 0.5, every=False) is (plant_key == KEY)
+        assert plant.wait_for_subscribers("measurement", 0.3) is False  # every: the silent one

@@ -22,8 +22,9 @@ summary.json).
 
 An evaluator started (or restarted) while a run is in progress joins it at the plant's next
 announcement (every second) and scores what it sees from then on: the samples before count as
-lost. summary.json is replaced atomically after every run, and the recording of a run is
-readable up to the last batch written even after a kill -9 (it then lacks its footer).
+lost. summary.json is replaced atomically after every run. The recordings are written by a
+process of their own, which outlives a kill -9 of the evaluator and finishes each file (footer
+included) from what it had received (docs/faults.md).
 """
 
 from __future__ import annotations

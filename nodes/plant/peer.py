@@ -338,20 +338,16 @@ def publish_run(
     )
     transport.subscribe("estimate", sender.on_estimate)
     transport.declare_alive("plant")
-    # A UDP probe needs an answer from every configured listener of a stream, the evaluator's
-    # included: without an evaluator the plant starts unprobed over UDP.
-    streams = (
-        ("measurement", "reference", "run")
-        if expect_evaluator
-        else ("measurement",)
-        if transport.name != "udp"
-        else ()
-    )
+    # A UDP probe waits for an answer from every configured listener of a stream, the
+    # evaluator's included; without an evaluator, from one listener of the measurements (the
+    # estimator: a peer with a wrong key answers no probe)
+    streams = ("measurement", "reference", "run") if expect_evaluator else ("measurement",)
     for stream in streams:
-        if not transport.wait_for_subscribers(stream, wait_s):
+        if not transport.wait_for_subscribers(stream, wait_s, every=expect_evaluator):
             raise UserError(
                 f"nobody subscribed to {stream!r} on rig {transport.rig!r} within "
-                f"{wait_s:g} s (start the estimator/evaluator, check --connect)"
+                f"{wait_s:g} s (start the estimator/evaluator; check --connect, or over UDP "
+                f"the ports and --udp-key-file)"
             )
     # A peer declares its liveliness token after all its subscriptions: seeing it means the
     # peer is fully up (no-op over UDP, where the probes above did that).

@@ -49,6 +49,7 @@ from pathlib import Path
 
 from codec.keys import DEFAULT_RIG, STREAMS, validate_rig
 from codec.messages import MAX_PAYLOAD_BYTES
+from nodes.errors import UserError
 from nodes.transport.base import (
     Callback,
     Delivery,
@@ -90,6 +91,11 @@ def read_key_file(path: str | os.PathLike) -> bytes:
         if os.stat(path).st_mode & 0o077:
             log.warning("--udp-key-file %s can be read by others (chmod 600 it)", path)
     return data
+
+
+class BindError(UserError, ValueError):
+    """A socket that cannot be bound (a port in use, an address not of this host): a mistake
+    of the configuration, reported as one line."""
 
 
 class Tagger:
@@ -191,17 +197,19 @@ class UdpPublisher:
             else:
                 self._counters.sent += 1
 
-    def probe(self, timeout_s: float) -> bool:
-        """Send empty probes until every remote address answered; False after `timeout_s`."""
+    def probe(self, timeout_s: float, every: bool = True) -> bool:
+        """Send empty probes until every remote address answered (`every` False: any one);
+        False after `timeout_s`."""
         pending = set(self._targets)
+        need = 0 if every else max(len(pending) - 1, 0)  # how many may stay unanswered
         deadline = time.monotonic() + timeout_s
         interval = 0.01
-        while pending:
+        while len(pending) > need:
             for target in pending:
                 with contextlib.suppress(OSError):
                     self.sock.sendto(self._probe, target)
             wait_until = min(deadline, time.monotonic() + interval)
-            while pending:
+            while len(pending) > need:
                 left = wait_until - time.monotonic()
                 if left <= 0 or not select.select([self.sock], [], [], left)[0]:
                     break
@@ -221,7 +229,7 @@ class UdpPublisher:
             if time.monotonic() >= deadline:
                 break
             interval = min(interval * 2, 0.2)
-        return not pending
+        return len(pending) <= need
 
 
 #: when several sockets are readable at once, the control stream goes first (a run's start must
@@ -454,7 +462,10 @@ class UdpTransport:
             sock.bind((local.host, local.port) if local else ("0.0.0.0", 0))
         except OSError as exc:
             sock.close()
-            raise ValueError(f"cannot bind UDP {stream} socket to {local}: {exc}") from None
+            raise BindError(
+                f"cannot bind UDP {stream} socket to {local}: {exc.strerror or exc} (another "
+                f"program or rig has the port: pick another --udp-port-base or --udp-listen)"
+            ) from None
         self._sockets.append(sock)
         return sock
 
@@ -530,10 +541,10 @@ class UdpTransport:
                 self._loop = _ReceiverLoop(self._limiter)
             self._loop.add(entry)
 
-    def wait_for_subscribers(self, stream: str, timeout_s: float) -> bool:
+    def wait_for_subscribers(self, stream: str, timeout_s: float, every: bool = True) -> bool:
         """Probe every remote address of `stream` (see the module docstring); True when all
-        answered, False after `timeout_s`."""
-        return self.publisher(stream).probe(timeout_s)
+        answered (`every` False: any one), False after `timeout_s`."""
+        return self.publisher(stream).probe(timeout_s, every)
 
     def declare_alive(self, role: str) -> None:
         """No liveliness on UDP (no-op)."""

@@ -433,8 +433,9 @@ class ZenohTransport:
                 self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
             )
 
-    def wait_for_subscribers(self, stream: str, timeout_s: float) -> bool:
-        """True as soon as at least one subscriber matches `stream` (False after `timeout_s`)."""
+    def wait_for_subscribers(self, stream: str, timeout_s: float, every: bool = True) -> bool:
+        """True as soon as at least one subscriber matches `stream` (False after `timeout_s`;
+        Zenoh cannot tell who subscribes: `every` changes nothing)."""
         pub = self.publisher(stream)._pub
         if pub.matching_status.matching:
             return True
