@@ -15,7 +15,6 @@ from pathlib import Path
 
 __all__ = [
     "SHIPPED_MODELS",
-    "check_output_file",
     "cycle_file",
     "data_dir",
     "ekf_params_file",
@@ -81,36 +80,3 @@ def estimator_state_dir() -> Path:
 def new_run_dir(root: Path | None = None) -> Path:
     """A new run folder name ``<root>/<date-time>`` (not created)."""
     return Path(root or recordings_dir()) / time.strftime("%Y%m%d-%H%M%S")
-
-
-def check_output_file(
-    path: str | os.PathLike,
-    what: str,
-    *,
-    suffix: str | None = None,
-    make_folders: bool = False,
-    hint: str = "",
-) -> Path:
-    """`path` if a file can be written there, checked before the work that makes it; else a
-    ``UserError`` ``<what>: <why>`` (a folder, no folder, a folder or a file not writable, not
-    ``suffix``). ``make_folders``: missing folders will be made (the first existing one above
-    must be writable). ``hint`` ends the not-writable messages."""
-    from nodes.errors import UserError
-
-    path = Path(path)
-    if suffix is not None and path.suffix.lower() != suffix:
-        raise UserError(f"{what}: expected a {suffix} file")
-    if path.is_dir():
-        raise UserError(f"{what}: a folder, not a file")
-    folder = path.parent
-    while make_folders and not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    if not folder.exists():
-        raise UserError(f"{what}: no folder {str(folder)!r}")
-    if not folder.is_dir():
-        raise UserError(f"{what}: {str(folder)!r} is not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"{what}: the folder {str(folder)!r} is not writable{hint}")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise UserError(f"{what}: the file is not writable{hint}")
-    return path

@@ -4,6 +4,7 @@ rate-limited, by the transport's delivery wrapper: a peer callback just raises V
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import threading
@@ -12,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from nodes.errors import UserError
 
 #: a run whose plant has been silent this long [s] (at least 10 sample periods) is over: the
 #: UDP peers' way to notice a crashed plant (Zenoh peers also see its liveliness token go)
@@ -185,3 +188,34 @@ def percentiles(values) -> dict[str, float | None]:
         "p99": float(np.percentile(v, 99)),
         "max": float(v.max()),
     }
+
+
+def check_output_file(
+    path: str | os.PathLike,
+    what: str,
+    *,
+    suffix: str | None = None,
+    make_folders: bool = False,
+    hint: str = "",
+) -> Path:
+    """`path` if a file can be written there, checked before the work that makes it; else a
+    ``UserError`` ``<what>: <why>`` (a folder, no folder, a folder or a file not writable, not
+    ``suffix``). ``make_folders``: missing folders will be made (the first existing one above
+    must be writable). ``hint`` ends the not-writable messages."""
+    path = Path(path)
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise UserError(f"{what}: expected a {suffix} file")
+    if path.is_dir():
+        raise UserError(f"{what}: a folder, not a file")
+    folder = path.parent
+    while make_folders and not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.exists():
+        raise UserError(f"{what}: no folder {str(folder)!r}")
+    if not folder.is_dir():
+        raise UserError(f"{what}: {str(folder)!r} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UserError(f"{what}: the folder {str(folder)!r} is not writable{hint}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UserError(f"{what}: the file is not writable{hint}")
+    return path

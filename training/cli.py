@@ -32,6 +32,7 @@ from pathlib import Path  # noqa: E402
 from nodes import paths  # noqa: E402
 from nodes.argtypes import int_at_least  # noqa: E402
 from nodes.errors import UserError  # noqa: E402
+from nodes.runtime import check_output_file  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +229,7 @@ def check_method_flags(args: argparse.Namespace) -> None:
 def check_out(path: Path) -> None:
     """``UserError`` naming --out if the artifact could not be written there (checked before
     the training, which takes minutes; save_model makes missing folders)."""
-    paths.check_output_file(path, f"bad --out {str(path)!r}", make_folders=True)
+    check_output_file(path, f"bad --out {str(path)!r}", make_folders=True)
 
 
 def train_command(args: argparse.Namespace) -> str:

@@ -32,7 +32,7 @@ import json
 from nodes.argtypes import existing_file, fraction, open_fraction
 from nodes.datainput import add_data_args, read_data, warn_coverage
 from nodes.errors import UserError
-from nodes.paths import check_output_file
+from nodes.runtime import check_output_file
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -161,7 +161,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def figure_path(args: argparse.Namespace) -> Path | None:
     """Where the figure goes (None: --no-figure), checked before the work: a .png file in a
     folder that exists and may be written (``UserError`` naming --figure otherwise)."""
-    from nodes.paths import check_output_file
+    from nodes.runtime import check_output_file
 
     if args.no_figure:
         return None
