@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -283,7 +284,9 @@ def run(args: argparse.Namespace) -> int:
             try:
                 estimator.wait_ready()
                 for name, path in files.items():
-                    stats_path = logs / f"plant-{layout}-{name}.json"
+                    # a layout given as an artifact path is named by its file
+                    tag = Path(layout).stem if os.sep in layout else layout
+                    stats_path = logs / f"plant-{tag}-{name}.json"
                     plant_args = [
                         "--data",
                         str(path),

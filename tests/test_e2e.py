@@ -236,3 +236,21 @@ def test_demo_generates_no_datasets_among_other_files(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "'test_a' not found in" in proc.stderr and "soc-hil datasets --out DIR" in proc.stderr
     assert sorted(p.name for p in measured.iterdir()) == [excerpt.name]  # nothing written
+
+
+@pytest.mark.timeout(180)
+def test_demo_runs_a_layout_given_as_an_artifact_path(data_dir, tmp_path):
+    from nodes.paths import model_file
+
+    artifact = tmp_path / "models" / "my_layout.json"
+    artifact.parent.mkdir()
+    artifact.write_bytes(model_file("layout2").read_bytes())
+    out = tmp_path / "run"
+    proc = soc_hil(
+        "demo", "--data-dir", str(data_dir), "--datasets", "test_a", "--layouts",
+        str(artifact), "--limit", "300", "--out", str(out), "--no-report", timeout=150,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    hil = [r for r in json.loads((out / "summary.json").read_text())["runs"] if r["mode"] == "hil"]
+    assert len(hil) == 1 and hil[0]["received"] == 300 and hil[0]["identical_to_sim"]
+    assert (out / "logs" / "plant-my_layout-test_a.json").is_file()

@@ -299,6 +299,88 @@ def test_bad_input_gives_a_one_line_error(case, needle, tmp_path) -> None:
         assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.timeout(60)
+def test_export_into_another_folder_never_replaces_a_file_unasked(recording, tmp_path) -> None:
+    out = tmp_path / "shared"
+    out.mkdir()
+    theirs = out / "layout2_test_a.parquet"
+    theirs.write_bytes(b"another run's export")
+    args = ["export", str(recording.parent), "--format", "parquet", "--out", str(out)]
+    proc = soc_hil(*args, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert str(theirs) in last and "--overwrite" in last, proc.stderr
+    assert theirs.read_bytes() == b"another run's export"
+    assert main([*args, "--overwrite"]) == 0
+    assert pq.read_table(theirs).num_rows == len(_expected(recording)[0])
+    # beside the recording, an earlier export of the same recording is regenerated
+    for _ in range(2):
+        assert main(["export", str(recording.parent), "--format", "parquet"]) == 0
+
+
+@pytest.mark.timeout(60)
+def test_a_truncated_recording_is_one_line(recording, tmp_path) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    data = recording.read_bytes()
+    (bad / "layout2_test_a.rrd").write_bytes(data[: len(data) // 2])
+    proc = soc_hil("export", str(bad), "--format", "csv", timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("soc-hil export: error: "), proc.stderr
+    assert "layout2_test_a.rrd" in lines[0]
+
+
+@pytest.mark.timeout(180)
+def test_repeated_runs_of_one_dataset_keep_every_recording(dataset_dir, tmp_path) -> None:
+    """Two runs of the same layout x dataset in one evaluator session, then a third from a new
+    session appending to the folder: three recordings, each exported with its own run's row."""
+    out = tmp_path / "run"
+    rig = LocalRig("zenoh", rig="repeat-runs-test")
+    logs = tmp_path / "logs"
+    limits = (400, 250, 150)
+    evaluators = (["--runs", "2"], ["--runs", "1"])
+    done = 0
+    for eval_extra in evaluators:
+        evaluator = Peer(
+            "evaluator",
+            ["--out", str(out), "--model", "coulomb", "--mf4", *eval_extra] + rig.args("evaluator"),
+            log_dir=logs,
+        )
+        estimator = None
+        try:
+            evaluator.wait_ready()
+            estimator = Peer(
+                "estimator", ["--model", "coulomb", *rig.args("estimator")], log_dir=logs
+            )
+            estimator.wait_ready()
+            for _ in range(int(eval_extra[1])):
+                plant = Peer(
+                    "plant",
+                    ["--data", str(dataset_dir / "test_a.csv"), "--no-progress"]
+                    + ["--limit", str(limits[done])]
+                    + rig.args("plant"),
+                    log_dir=logs,
+                )
+                assert plant.wait() == 0, plant.tail()
+                done += 1
+            assert evaluator.wait(60) == 0, evaluator.tail()
+        finally:
+            for p in (estimator, evaluator):
+                if p is not None:
+                    p.stop()
+    names = ["coulomb_test_a.rrd", "coulomb_test_a-2.rrd", "coulomb_test_a-3.rrd"]
+    assert sorted(p.name for p in out.glob("*.rrd")) == sorted(names)
+    hil = [r for r in json.loads((out / "summary.json").read_text())["runs"] if r["mode"] == "hil"]
+    assert [r["received"] for r in hil] == list(limits)
+    for name, row, n in zip(names, hil, limits, strict=True):
+        with asammdf.MDF((out / name).with_suffix(".mf4")) as mdf:
+            meta = json.loads(bytes(mdf.extract_attachment(0)[0]))
+            assert mdf.get("seq").samples.size == n
+        assert meta["source"] == name and meta["samples"] == n
+        assert meta["hil"]["run_id"] == row["run_id"] and meta["hil"]["received"] == n
+
+
 @pytest.mark.timeout(180)
 def test_demo_mf4_writes_an_mf4_beside_each_recording(dataset_dir, tmp_path) -> None:
     out = tmp_path / "run"

@@ -160,7 +160,8 @@ def run_metadata(
 
     ``props``: the recording's properties (layout, dataset, ma_window); ``info``: the top-level
     keys of summary.json; ``rows``: its rows (``SummaryRow``), of which the last "sim" and the
-    last "hil" of this layout x dataset are kept.
+    last "hil" of this layout x dataset are kept; when the recording names its run
+    (``run_id``) and a "hil" row has it, that row and the "sim" row before it.
     """
     from nodes.evaluator.summary import norm_dataset, norm_layout
 
@@ -168,9 +169,14 @@ def run_metadata(
     dataset = str(props.get("dataset", ""))
     key = (norm_layout(layout), norm_dataset(dataset))
     modes: dict[str, dict] = {}
+    run_id = props.get("run_id")
     for row in rows:
-        if row.key == key:
-            modes[row.mode] = row.to_dict()
+        if row.key != key:
+            continue
+        if row.mode == "hil" and run_id is not None and row.run_id == run_id:
+            modes["hil"] = row.to_dict()
+            break  # this recording's run: its sim row came just before it
+        modes[row.mode] = row.to_dict()
     return _jsonable(
         {
             "format": EXPORT_FORMAT,
@@ -389,6 +395,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, metavar="DIR", help="where to write (default: RUN)"
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace files of the same names in --out (without it, a file there is an error, "
+        "nothing is written; in RUN itself a recording's earlier export is always replaced)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -409,6 +421,16 @@ def run(args: argparse.Namespace) -> int:
         info, rows = load_summary(run_dir)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    out = args.out
+    if out is not None and not args.overwrite and out.resolve() != run_dir.resolve():
+        # another folder may hold the exports of another run under the same names
+        there = [out / f"{rrd.stem}.{args.format}" for rrd in files]
+        clash = [p for p in there if p.exists()]
+        if clash:
+            raise UserError(
+                f"{clash[0]} exists ({len(clash)} of {len(there)} files to write): pass "
+                "--overwrite to replace them, or another --out; nothing was written"
+            )
     for rrd in files:
         try:
             written = export_recording(rrd, args.format, args.out, info=info, rows=rows)

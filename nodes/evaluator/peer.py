@@ -439,6 +439,7 @@ class Evaluator:
         self.runs: list[SummaryRow] = []
         self.info: dict = {}
         self.runs_done = 0
+        self._rrd_paths: set[Path] = set()  # the recordings this session has begun
         self._load_existing()
 
     def _load_existing(self) -> None:
@@ -449,15 +450,19 @@ class Evaluator:
 
     def _recorder(self, st: RunState):
         if st.recorder is None and self.record and st.model_id:
-            from nodes.evaluator.recorder import RecorderProcess, rrd_path
+            from nodes.evaluator.recorder import RecorderProcess, new_rrd_path
 
             layout = self.resolver.name(st.model_id)
+            # an earlier run of the same layout x dataset in this folder keeps its recording
+            path = new_rrd_path(self.out_dir, layout, st.dataset, self._rrd_paths)
+            self._rrd_paths.add(path)
             # each recording in a process of its own: what rerun keeps per closed recording
             # would otherwise add up, run after run, in a long-lived evaluator
             st.recorder = RecorderProcess(
-                rrd_path(self.out_dir, layout, st.dataset),
+                path,
                 layout=layout,
                 dataset=st.dataset,
+                run_id=st.run_id,
                 connect_url=self.rerun_connect,
                 level=st.level,
                 # a live recording may run for hours: rerun's in-memory footer index would grow

@@ -22,7 +22,9 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 import weakref
+from collections.abc import Container
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,6 +105,16 @@ PANELS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 def rrd_path(run_dir: Path, layout: str, dataset: str) -> Path:
     """The recording of (layout, dataset) in a run folder: ``RUN/<layout>_<dataset>.rrd``."""
     return Path(run_dir) / f"{layout}_{dataset}.rrd"
+
+
+def new_rrd_path(run_dir: Path, layout: str, dataset: str, reserved: Container[Path] = ()) -> Path:
+    """The path for a new recording of (layout, dataset): `rrd_path`, or where an earlier run
+    of the same layout x dataset left its recording (or `reserved` holds it), the first free
+    ``<layout>_<dataset>-2.rrd``, ``-3``, ... A recording is never replaced."""
+    path, k = rrd_path(run_dir, layout, dataset), 2
+    while path.exists() or path in reserved:
+        path, k = Path(run_dir) / f"{layout}_{dataset}-{k}.rrd", k + 1
+    return path
 
 
 #: the window a live recording's plots follow: the latest minute (and as many samples at 10 Hz)
@@ -341,6 +353,7 @@ class RunRecorder:
         max_delay_s: float = DEFAULT_MAX_DELAY_S,
         level: str = "pack",
         footer_at_close: bool = False,
+        run_id: str | None = None,
     ) -> None:
         import rerun as rr
 
@@ -386,10 +399,15 @@ class RunRecorder:
         else:
             self._rec.save(self.path, default_blueprint=blueprint, write_footer=footer)
         self._rec.send_recording_name(f"{self.layout} {self.dataset}")
+        extra = {} if run_id is None else {"run_id": str(run_id)}
         self._rec.send_property(
             "soc_hil",
             rr.AnyValues(
-                layout=self.layout, dataset=self.dataset, ma_window=int(ma_window), level=level
+                layout=self.layout,
+                dataset=self.dataset,
+                ma_window=int(ma_window),
+                level=level,
+                **extra,
             ),
         )
         for entity, s in SERIES.items():
@@ -858,19 +876,30 @@ def compact_rrd(path: Path, *, timeout_s: float = 300.0) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+def _chunks(path: Path):
+    """The chunks of a recording, read with rerun's reader; its warning about a file without
+    footer (a truncated or killed recording, still readable) goes to the log, not stderr."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reader = RrdReader(Path(path))
+    for w in caught:
+        log.debug("%s: %s", path, w.message)
+    yield from reader.stream()
+
+
 def read_columns(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """All scalar series of a recording: entity -> (seq int64, time_s float64, values float64).
 
     Sorted by ``seq``; entities named as in :data:`SERIES` (no leading ``/``); ``time_s`` is
     the recorded nanoseconds / 1e9 (NaN for a series logged without that timeline).
     """
-    from rerun.chunk import RrdReader
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no recording at {path}")
     parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-    for chunk in RrdReader(path).stream():
+    for chunk in _chunks(path):
         if chunk.is_static or chunk.is_empty:
             continue
         batch = chunk.to_record_batch()
@@ -934,18 +963,16 @@ def verify_rrd(path: Path, *, timeout_s: float = 60.0) -> tuple[bool, str]:
 
 
 def read_properties(path: Path) -> dict[str, object]:
-    """The ``layout``, ``dataset``, ``ma_window`` and ``level`` stored in a recording (empty if
-    absent)."""
-    from rerun.chunk import RrdReader
-
+    """The ``layout``, ``dataset``, ``ma_window``, ``level`` and ``run_id`` stored in a
+    recording (empty if absent; ``run_id`` only in recordings of the evaluator)."""
     props: dict[str, object] = {}
-    for chunk in RrdReader(Path(path)).stream():
+    for chunk in _chunks(path):
         if not chunk.entity_path.startswith("/__properties"):
             continue
         batch = chunk.to_record_batch()
         for name in batch.schema.names:
             key = name.rsplit(":", 1)[-1]
-            if key in ("layout", "dataset", "ma_window", "level"):
+            if key in ("layout", "dataset", "ma_window", "level", "run_id"):
                 col = batch.column(name).flatten().to_pylist()
                 if col:
                     props[key] = col[-1]

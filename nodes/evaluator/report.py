@@ -114,11 +114,12 @@ def group_rows(rows: list[SummaryRow]) -> dict[Key, dict[str, SummaryRow]]:
 
 
 def _recordings(run_dir: Path) -> dict[tuple[str, str], tuple[Path, dict]]:
-    """(layout, dataset) -> (.rrd file, its properties); keys from the properties or the name."""
+    """(layout, dataset) -> (.rrd file, its properties); keys from the properties or the name.
+    Of several recordings of one key (runs repeated in one folder) the newest, as the rows."""
     from nodes.evaluator.recorder import read_properties
 
     out: dict[tuple[str, str], tuple[Path, dict]] = {}
-    for path in sorted(Path(run_dir).glob("*.rrd")):
+    for path in sorted(Path(run_dir).glob("*.rrd"), key=lambda p: (p.stat().st_mtime, p.name)):
         try:
             props = read_properties(path)
         except Exception as exc:  # a damaged file must not stop the report
