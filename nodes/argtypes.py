@@ -53,6 +53,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0."""
+    value = _number(text, float)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
 def fraction(text: str) -> float:
     """A number in 0..1 (an SOC)."""
     value = _number(text, float)

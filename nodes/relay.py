@@ -17,12 +17,15 @@ import argparse
 import contextlib
 import heapq
 import logging
+import math
 import random
 import select
 import socket
 import threading
 import time
 from dataclasses import dataclass
+
+from nodes.argtypes import int_at_least, non_negative_float
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +73,8 @@ class ImpairingRelay:
                 raise ValueError(f"bad {name} probability {p!r}: expected 0..1")
         if drop + duplicate + reorder > 1.0:
             raise ValueError("drop + duplicate + reorder must not exceed 1")
-        if not delay_s >= 0.0:
-            raise ValueError(f"bad delay {delay_s!r}: expected seconds >= 0")
+        if not 0.0 <= delay_s < math.inf:
+            raise ValueError(f"bad delay_s {delay_s!r}: expected finite seconds >= 0")
         self.target = (socket.gethostbyname(target[0]), int(target[1]))
         self.drop, self.duplicate, self.reorder = drop, duplicate, reorder
         self.delay_s = delay_s
@@ -184,6 +187,12 @@ def _addr(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"bad address {text!r}: expected HOST:PORT")
+    try:
+        socket.gethostbyname(host)
+    except (OSError, UnicodeError):
+        raise argparse.ArgumentTypeError(
+            f"bad address {text!r}: {host!r} is no IPv4 address or known host"
+        ) from None
     return host, int(port)
 
 
@@ -209,8 +218,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="P",
         help="hold a datagram back and send it after the next one",
     )
-    parser.add_argument("--delay-ms", type=float, default=0.0, metavar="MS")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--delay-ms",
+        type=non_negative_float,
+        default=0.0,
+        metavar="MS",
+        help="hold every datagram this long [ms]",
+    )
+    parser.add_argument("--seed", type=int_at_least(0), default=0)
 
 
 def run(args: argparse.Namespace) -> int:

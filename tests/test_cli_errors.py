@@ -96,6 +96,21 @@ def test_view_ports_are_checked_up_front(value, capsys):
     fails(["view", "--web", "--grpc-port", value], capsys, "--grpc-port", repr(value))
 
 
+@pytest.mark.parametrize(
+    ("extra", "names"),
+    [
+        (["--delay-ms", "inf"], ["--delay-ms", "'inf'"]),
+        (["--delay-ms", "-5"], ["--delay-ms", "'-5'"]),
+        (["--drop", "1.5"], ["--drop", "'1.5'"]),
+        (["--seed", "x"], ["--seed", "'x'"]),
+        (["--listen", "256.1.1.1:5"], ["--listen", "'256.1.1.1:5'"]),
+    ],
+)
+def test_the_relay_names_a_bad_value(extra, names, capsys):
+    argv = ["relay", "--listen", "127.0.0.1:0", "--to", "127.0.0.1:9", *extra]
+    fails(argv, capsys, *names)
+
+
 @pytest.mark.parametrize("value", ["-5x", "-1e3", "-5"])
 def test_a_pace_that_starts_with_a_dash_is_named(value, capsys):
     argv = ["plant", "--data", str(MEASURED), "--pace", value]

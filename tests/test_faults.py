@@ -85,6 +85,46 @@ def test_lockstep_through_a_lossy_link_loses_nothing(peers, dataset_dir, tmp_pat
     assert plant_stats["resent"] > 100 and plant_stats["lost"] == 0
 
 
+def test_estimates_for_samples_not_sent_yet_do_not_stall_lockstep(peers, dataset_dir, tmp_path):
+    """A stranger on the loopback floods the plant with valid estimates for samples ahead of
+    the run: they are counted and ignored; every real answer still counts, nothing is lost."""
+    import socket
+    import threading
+
+    from codec.messages import Estimate, encode_fields
+
+    base = free_udp_port_base()
+    stats = tmp_path / "plant.json"
+    n = 1000
+    peers("estimator", "--model", "coulomb", "--no-state", *udp(base))
+    stop = threading.Event()
+
+    def forge() -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            k = 0
+            while not stop.is_set():
+                seq = (3, 17, n - 1, 10**6)[k % 4]
+                payload = encode_fields(Estimate, seq, seq * 0.1, 0.5, "forged", 1.0)
+                sock.sendto(payload, ("127.0.0.1", base + 20))
+                k += 1
+                time.sleep(0.002)
+
+    forger = threading.Thread(target=forge, daemon=True)
+    forger.start()
+    try:
+        plant = peers("plant", "--data", dataset_dir / "test_a.csv", "--pace", "lockstep",
+                      "--limit", n, "--no-progress", "--stats-json", stats,
+                      "--without-evaluator", *udp(base), ready=False)  # fmt: skip
+        assert plant.wait(60) == 0, plant.tail()
+    finally:
+        stop.set()
+        forger.join(5)
+    got = json.loads(stats.read_text())
+    assert (got["sent"], got["answered"], got["lost"]) == (n, n, 0), got
+    assert got["unsent"] > 0
+    assert "not sent yet" in plant.tail()
+
+
 def test_paced_counts_through_a_lossy_link_are_exact(peers, dataset_dir, tmp_path):
     """At 20x (no resends): lost = dropped + arrived after a newer sample; duplicates = the
     duplicated datagrams."""

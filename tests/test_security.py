@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import stat
 import subprocess
@@ -262,6 +263,43 @@ def test_a_missing_certificate_file_is_named(secrets, tmp_path, capsys):
     tls = json.loads(conf.get_json("transport/link/tls"))
     assert tls["connect_certificate"] == str(secrets / "plant.pem") and tls["enable_mtls"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+@pytest.mark.parametrize("broken", ["key", "cert", "ca", "mismatch"])
+def test_a_malformed_certificate_file_is_named(secrets, broken, tmp_path, capsys):
+    """A --secure file that is there but wrong is named before any connection (zenoh would
+    only report a failed connection, as if the router were down)."""
+    for name in ("ca.pem", "estimator.pem", "estimator-key.pem"):
+        (tmp_path / name).write_bytes((secrets / name).read_bytes())
+    bad = {
+        "key": "estimator-key.pem",
+        "cert": "estimator.pem",
+        "ca": "ca.pem",
+        "mismatch": "estimator-key.pem",
+    }[broken]
+    if broken == "mismatch":  # a valid key of another role
+        (tmp_path / bad).write_bytes((secrets / "plant-key.pem").read_bytes())
+    else:
+        (tmp_path / bad).write_text("garbage\n")
+    argv = ["estimator", "--model", "coulomb", "--secure", str(tmp_path)]
+    assert cli.main([*argv, "--connect", "tls/127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(tmp_path / bad) in err, err
+    assert "is the router up" not in err
+    if broken == "mismatch":
+        assert "not a certificate and its private key" in err
+
+
+def test_a_peers_password_file_readable_by_others_is_warned_of(tmp_path, caplog):
+    pw = tmp_path / "plant.pw"
+    pw.write_text("plant:s3cret\n")
+    for mode, warned in ((0o644, True), (0o600, False)):
+        pw.chmod(mode)
+        caplog.clear()
+        args = parse_transport_args(["--usrpwd-file", str(pw), "--connect", "tcp/127.0.0.1:1"])
+        with caplog.at_level(logging.WARNING):
+            zenoh_config_from_args(args, "plant")
+        assert ("can be read by others" in caplog.text) is warned, caplog.text
 
 
 def test_acl_monitor_attributes_drops_to_the_client_that_sent_them():
@@ -638,13 +676,21 @@ def test_user_password_alone_over_tcp(tmp_path):
         router.close()
 
 
-def test_router_refuses_bad_options_in_one_line():
+def test_router_refuses_bad_options_in_one_line(tmp_path):
+    usrpwd = tmp_path / "users.pw"
+    usrpwd.write_text("plant:a\nestimator:b\nevaluator:c\n")
+    usrpwd.chmod(0o600)
     for argv, needle in (
         (["router", "--listen", "tls/127.0.0.1:1"], "--secure DIR and/or --usrpwd-file"),
         (["router", "--listen", "tls/127.0.0.1:1", "--secure", "/nonexistent"], "/nonexistent"),
         (
             ["router", "--listen", "tls/127.0.0.1:1", "--usrpwd-file", "/nonexistent"],
             "/nonexistent",
+        ),
+        (
+            ["router", "--listen", "tcp/127.0.0.1:1", "--usrpwd-file", str(usrpwd)]
+            + ["--stats-json", "/nonexistent/stats.json"],
+            "--stats-json /nonexistent/stats.json",
         ),
     ):
         proc = subprocess.run(

@@ -58,8 +58,10 @@ from nodes.runtime import (
     write_ready_file,
 )
 from nodes.transport import Transport, add_transport_args, open_transport
+from nodes.transport.base import RateLimited
 
 log = logging.getLogger(__name__)
+_limited = RateLimited(log)
 
 
 def wire_name(text: str) -> str:
@@ -82,6 +84,9 @@ class PlantStats:
     resent: int = 0
     lost: int = 0
     answered: int = 0
+    #: estimates whose seq the plant has not sent yet (forged, or another run's): ignored, so
+    #: that the real answer, when it comes, still counts and lockstep goes on
+    unsent: int = 0
     wall_s: float = 0.0
 
     def as_dict(self, rtt_us: np.ndarray) -> dict:
@@ -91,6 +96,7 @@ class PlantStats:
             "resent": self.resent,
             "lost": self.lost,
             "answered": self.answered,
+            "unsent": self.unsent,
             "wall_s": self.wall_s,
             "samples_per_s": self.samples / self.wall_s if self.wall_s > 0 else None,
             "rtt_us": percentiles(rtt_us),
@@ -205,7 +211,14 @@ class RunSender:
         now = time.perf_counter()
         with self._lock:
             k = msg.seq
-            if k >= self.run.n or not math.isnan(self.arrival_s[k]):
+            if k >= self.sent:
+                self.stats.unsent += 1
+                _limited.warning(
+                    "unsent", "an estimate for sample %d, not sent yet (%d sent): ignored", k,
+                    self.sent,
+                )  # fmt: skip
+                return
+            if not math.isnan(self.arrival_s[k]):
                 return
             self.arrival_s[k] = now
             if self.lockstep and k != self._resent_k:

@@ -306,9 +306,22 @@ def router_config(
 
 
 def _write_json(path: str | Path, data: dict) -> None:
+    """Write `data` to `path` through a temporary file beside it (OSError when it cannot)."""
     tmp = Path(f"{path}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_stats(path: str | Path, data: dict, limiter: RateLimited) -> None:
+    """The periodic write of --stats-json: a failure (a full disk, a folder gone) is logged,
+    rate-limited; the router goes on serving its rig."""
+    try:
+        _write_json(path, data)
+    except OSError as exc:
+        limiter.warning("stats-json", "--stats-json %s: cannot write: %s", path, exc)
 
 
 def _rig_arg(text: str) -> str:
@@ -405,6 +418,14 @@ def run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     monitor = AclMonitor()
+    if args.stats_json:  # the first write, before the router starts: a bad path is one line
+        try:
+            _write_json(args.stats_json, monitor.stats())
+        except OSError as exc:
+            raise UserError(
+                f"--stats-json {args.stats_json}: cannot write: {exc.strerror or exc}"
+            ) from None
+    limiter = RateLimited(log)
     tap = None if args.no_denial_log else ZenohLogTap(monitor).start()
     session = None
     try:
@@ -430,7 +451,7 @@ def run(args: argparse.Namespace) -> int:
         while not stop.wait(1.0):
             if args.stats_json and monitor.changed:
                 monitor.changed = False
-                _write_json(args.stats_json, monitor.stats())
+                _write_stats(args.stats_json, monitor.stats(), limiter)
     finally:
         if session is not None:
             with contextlib.suppress(Exception):
@@ -440,7 +461,7 @@ def run(args: argparse.Namespace) -> int:
             tap.stop()
     stats = monitor.stats()
     if args.stats_json:
-        _write_json(args.stats_json, stats)
+        _write_stats(args.stats_json, stats, limiter)
     print(
         f"soc-hil router stopped: {stats['acl_denied']} messages denied by the ACL, "
         f"{stats['tls_refused']} TLS and {stats['usrpwd_refused']} user/password connections "

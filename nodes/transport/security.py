@@ -22,6 +22,7 @@ username = role when the router has a user/password dictionary):
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -37,6 +38,8 @@ from codec.keys import (
     liveliness_key,
     validate_rig,
 )
+
+log = logging.getLogger(__name__)
 
 #: stream -> the role that publishes it (the first chunk of its key below ``soc-hil/<rig>/``)
 PUBLISHER_ROLE: dict[str, str] = {s: path.split("/")[0] for s, path in STREAM_PATHS.items()}
@@ -70,7 +73,40 @@ def secure_files(directory: str | Path, role: str) -> SecureFiles:
                 f"--secure {directory}: missing {path} (soc-hil certs writes ca.pem, "
                 f"<role>.pem and <role>-key.pem)"
             )
+    _check_pem(files, directory)
     return files
+
+
+def _check_pem(files: SecureFiles, directory: str | Path) -> None:
+    """ValueError naming the file when a --secure file is not what its name says (checked
+    here: zenoh would only report a failed connection, blaming the router)."""
+    import ssl
+
+    for path, marker, what in (
+        (files.ca, "-----BEGIN CERTIFICATE-----", "a PEM certificate"),
+        (files.cert, "-----BEGIN CERTIFICATE-----", "a PEM certificate"),
+        (files.key, "PRIVATE KEY-----", "a PEM private key"),
+    ):
+        try:
+            text = path.read_text(encoding="ascii", errors="replace")
+        except OSError as exc:
+            raise ValueError(f"--secure {directory}: cannot read {path}: {exc.strerror}") from None
+        if marker not in text:
+            raise ValueError(f"--secure {directory}: {path} is not {what}")
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    try:
+        ctx.load_verify_locations(cafile=str(files.ca))
+    except ssl.SSLError as exc:
+        raise ValueError(
+            f"--secure {directory}: {files.ca} is not a usable CA certificate ({exc.reason})"
+        ) from None
+    try:
+        ctx.load_cert_chain(str(files.cert), str(files.key))
+    except ssl.SSLError as exc:
+        raise ValueError(
+            f"--secure {directory}: {files.cert} and {files.key} are not a certificate and "
+            f"its private key ({exc.reason})"
+        ) from None
 
 
 def _credential_lines(path: Path, what: str) -> list[tuple[str, str]]:
@@ -349,5 +385,7 @@ def client_security_dict(
         out["listen/endpoints"] = []
     if usrpwd_file is not None:
         user, password = read_usrpwd_file(usrpwd_file)
+        if loose_permissions(usrpwd_file):
+            log.warning("--usrpwd-file %s can be read by others (chmod 600 it)", usrpwd_file)
         out["transport/auth/usrpwd"] = {"user": user, "password": password}
     return out
