@@ -100,6 +100,16 @@ def temperature_C(text: str) -> float:
     return value
 
 
+def ip_address(text: str) -> str:
+    """A numeric IPv4 or IPv6 address (what a server binds to)."""
+    import ipaddress
+
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an IP address") from None
+
+
 def port(text: str) -> int:
     """A TCP/UDP port number, 1..65535."""
     value = _number(text, int)

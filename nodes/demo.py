@@ -61,7 +61,8 @@ def find_dataset(data_dir: Path, name: str) -> Path:
     if len(hits) > 1:
         raise UserError(
             f"bad --datasets entry {name!r}: {len(hits)} files match in {data_dir} "
-            f"({', '.join(str(h.relative_to(data_dir)) for h in hits[:4])}); name one"
+            f"({', '.join(str(h.relative_to(data_dir)) for h in hits[:4])}"
+            f"{', ...' if len(hits) > 4 else ''}); name one"
         )
     return hits[0] if hits else direct
 

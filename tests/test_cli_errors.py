@@ -96,6 +96,29 @@ def test_view_ports_are_checked_up_front(value, capsys):
     fails(["view", "--web", "--grpc-port", value], capsys, "--grpc-port", repr(value))
 
 
+@pytest.mark.parametrize("value", ["localhost", "999.1.1.1", "1.2.3"])
+def test_view_bind_is_an_ip_address(value, capsys):
+    fails(["view", "--web", "--bind", value], capsys, "--bind", repr(value))
+
+
+def test_view_web_port_in_use_is_one_line_before_any_url(tmp_path, capsys):
+    import socket
+
+    from tests.test_report import _record
+
+    _record(tmp_path, "layout2", "test_a", seed=0)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        taken = busy.getsockname()[1]
+        argv = ["view", "--web", str(tmp_path), "--web-port", str(taken), "--grpc-port", "1"]
+        assert cli.main(argv) == 2
+    cap = capsys.readouterr()
+    assert "open http" not in cap.out
+    line = error_line(cap.err, "view")
+    assert f"--web-port {taken}" in line and "in use" in line.lower(), line
+
+
 @pytest.mark.parametrize(
     ("extra", "names"),
     [

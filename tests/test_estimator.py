@@ -1,6 +1,7 @@
 """Shipped NARX models on the default-seed datasets; the evaluate command."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,6 +62,33 @@ def test_estimators_do_not_share_state():
     yb = b.step(10.0, 52.0, 25.0, 0.1)
     assert abs(ya - yb) > 0.1
     assert a.model_id == b.model_id and a.model_id.startswith("layout2:")
+
+
+@pytest.mark.timeout(60)
+def test_evaluate_json_is_strict_json_on_the_shortest_file(tmp_path, capsys):
+    """Two rows (the least a file may have) are shorter than a network's delays: the loop
+    diagnostics are null, never NaN/Infinity, and nothing warns."""
+    import warnings
+
+    from nodes.cli import main
+
+    excerpt = Path(__file__).parent / "data" / "lg_hg2_551_US06_excerpt.csv"
+    two = tmp_path / "two.csv"
+    two.write_text("".join(excerpt.read_text().splitlines(keepends=True)[:3]))
+    argv = ["evaluate", "--model", "lg_hg2_layout2", "--data", str(two)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main([*argv, "--json"]) == 0
+        out = capsys.readouterr().out
+
+        def strict(name: str):
+            raise ValueError(f"not JSON: {name}")
+
+        res = json.loads(out, parse_constant=strict)
+        assert res["samples"] == 2
+        assert res["loop_time_constant_s"] is None and res["loop_settling_offset"] is None
+        assert main(argv) == 0
+    assert "time constant n/a, settles at n/a" in capsys.readouterr().out
 
 
 @pytest.mark.timeout(60)

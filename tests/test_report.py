@@ -203,3 +203,30 @@ def test_update_readme_replaces_only_the_block(run_dir: Path, tmp_path: Path) ->
     (tmp_path / "plain.md").write_text("no block here\n")
     with pytest.raises(ValueError, match="no generated block"):
         update_readme(tmp_path / "plain.md", run_dir)
+
+
+@pytest.mark.timeout(120)
+def test_report_of_repeated_runs_and_odd_names(tmp_path: Path, monkeypatch) -> None:
+    """A pair run twice: the tables show the last, a note counts the earlier, every recording
+    is listed; figure links survive spaces and parentheses; paths do not depend on the
+    folder the report was made from."""
+    run = tmp_path / "my run"
+    m1 = _record(run, "layout2", "us06 (300)", seed=1)
+    (run / "layout2_us06 (300).rrd").rename(run / "layout2_us06 (300)-2.rrd")
+    m2 = _record(run, "layout2", "us06 (300)", seed=2)
+    runs = [
+        _entry("layout2", "us06 (300)", "sim", m1),
+        _entry("layout2", "us06 (300)", "hil", m1, run_id="first"),
+        _entry("layout2", "us06 (300)", "sim", m2),
+        _entry("layout2", "us06 (300)", "hil", m2, run_id="second"),
+    ]
+    (run / "summary.json").write_text(json.dumps({"runs": runs}))
+    monkeypatch.chdir(run)
+    text = write_report(Path(".")).read_text()
+    assert text.startswith("# soc-hil run `my run`")
+    assert "1 earlier run(s)" in text
+    assert "- `layout2_us06 (300).rrd`" in text and "- `layout2_us06 (300)-2.rrd`" in text
+    row = next(line for line in text.splitlines() if line.startswith("| layout 2 |"))
+    assert f"{100 * m2['mape']:.2f} %" in row
+    assert "](<fig_soc_layout2_" in text and "(300).png>)" in text
+    assert f"soc-hil view '{run}'" in text

@@ -357,21 +357,26 @@ def loop_diagnostics(
     ``τ = sample_period_s / (1 − g)`` and settles at the offset ``Σr / Σ(1 − g)``:
 
     ``loop_time_constant_s``: median τ [s]; ``loop_settling_offset``: that offset [fraction of
-    SOC], the error the estimate drifts to when the run is long against τ.
+    SOC], the error the estimate drifts to when the run is long against τ. Both None on a
+    record no longer than the network's delays, τ None where the loop does not pull back.
     """
     a = model.arch
     xs = scale(input_series(a, current_A, voltage_V, temperature_C, dt_s), model.x_min, model.x_max)
     ys = scale(np.asarray(soc, dtype=np.float64), model.y_min, model.y_max)
     depth = max(max(a.input_delays), max(a.output_delays))
     z = regressors(a, xs, ys)[depth:]
+    if len(z) == 0:
+        return {"loop_time_constant_s": None, "loop_settling_offset": None}
     h = np.tanh(z @ model.W1.T + model.b1)
     n_fb = len(a.output_delays)
     pull = 1.0 - ((1.0 - h * h) * model.W2) @ model.W1[:, -n_fb:].sum(axis=1)
     resid = (h @ model.W2 + model.b2 - ys[depth:]) * (model.y_max - model.y_min) / 2.0
-    tau = sample_period_s / np.median(pull)
+    median_pull, total_pull = float(np.median(pull)), float(np.sum(pull))
+    tau = sample_period_s / median_pull if median_pull > 0 else math.inf
+    offset = float(np.sum(resid)) / total_pull if total_pull != 0 else math.inf
     return {
-        "loop_time_constant_s": float(tau) if tau > 0 else math.inf,
-        "loop_settling_offset": float(np.sum(resid) / np.sum(pull)),
+        "loop_time_constant_s": tau if math.isfinite(tau) else None,
+        "loop_settling_offset": offset if math.isfinite(offset) else None,
     }
 
 

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"bad --estimates-out {args.estimates_out!r}: {exc}") from None
         res["estimates_out"] = str(args.estimates_out)
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(res, allow_nan=False))
         return 0
     rec = res["recovery_s"]
     print(f"model     {res['model']} ({res['model_id']})")
@@ -121,9 +121,11 @@ def run(args: argparse.Namespace) -> int:
         f"(|error| ≤ {100 * res['tolerance']:g} % for good)"
     )
     if "loop_time_constant_s" in res:
+        tau, offset = res["loop_time_constant_s"], res["loop_settling_offset"]
         print(
-            f"loop      time constant {res['loop_time_constant_s']:.0f} s, settles at "
-            f"{100 * res['loop_settling_offset']:+.3f} % (linearised along the reference)"
+            f"loop      time constant {'n/a' if tau is None else f'{tau:.0f} s'}, settles at "
+            f"{'n/a' if offset is None else f'{100 * offset:+.3f} %'} "
+            "(linearised along the reference)"
         )
     return 0
 

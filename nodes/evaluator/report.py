@@ -15,6 +15,7 @@ import argparse
 import json
 import logging
 import re
+import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,8 @@ class ReportInput:
     recordings: dict[Key, tuple[Path, dict]] = field(default_factory=dict)
     figs: dict[Key, list[tuple[str, str]]] = field(default_factory=dict)
     figures_note: str | None = None
+    #: runs in summary.json that a later run of the same layout x dataset hides in the tables
+    earlier_runs: int = 0
 
     @property
     def keys(self) -> list[Key]:
@@ -211,7 +214,10 @@ def write_report(run_dir: Path) -> Path:
     if not run_dir.is_dir():
         raise FileNotFoundError(f"no run folder {run_dir}")
     info, rows = load_summary(run_dir)
-    rep = ReportInput(run_dir, info, group_rows(rows), _recordings(run_dir))
+    grouped = group_rows(rows)
+    hil_rows = sum(r.mode == "hil" for r in rows)
+    rep = ReportInput(run_dir, info, grouped, _recordings(run_dir))
+    rep.earlier_runs = hil_rows - sum("hil" in modes for modes in grouped.values())
     if not rep.grouped and not rep.recordings:
         raise FileNotFoundError(
             f"nothing to report in {run_dir}: no summary.json and no .rrd files"
@@ -225,7 +231,15 @@ def write_report(run_dir: Path) -> Path:
 
 def render(rep: ReportInput) -> str:
     """report.md as text, section by section."""
-    lines: list[str] = [f"# soc-hil run `{rep.info.get('run') or rep.run_dir.name}`", ""]
+    name = rep.info.get("run") or rep.run_dir.resolve().name
+    lines: list[str] = [f"# soc-hil run `{name}`", ""]
+    if rep.earlier_runs:
+        lines += [
+            f"The tables show the last run of each layout × dataset; {rep.earlier_runs} "
+            "earlier run(s) of the same layout × dataset are in summary.json and keep their "
+            "recordings (listed at the end).",
+            "",
+        ]
     for section in (
         _run_section,
         _table5_section,
@@ -407,18 +421,20 @@ def _figures_section(rep: ReportInput) -> list[str]:
     for key in sorted(rep.figs):
         out += [f"### {_label_layout(key[0])}, {_label_dataset(key[1])}", ""]
         for caption, name in rep.figs[key]:
-            out += [f"![{caption}]({name})", ""]
+            # a file name with spaces or parentheses is a link target only in <...>
+            target = f"<{name}>" if any(c in name for c in " ()") else name
+            out += [f"![{caption}]({target})", ""]
     return out
 
 
 def _recordings_section(rep: ReportInput) -> list[str]:
     out = ["## Recordings", ""]
-    if not rep.recordings:
+    files = sorted(rep.run_dir.glob("*.rrd"))  # every one: earlier runs' too
+    if not files:
         return out + ["None.", ""]
-    for key in sorted(rep.recordings):
-        p = rep.recordings[key][0]
+    for p in files:
         out.append(f"- `{p.name}` ({p.stat().st_size / 1e6:.1f} MB)")
-    d = rep.run_dir
+    d = shlex.quote(str(rep.run_dir.resolve()))
     return out + ["", f"Open them with `soc-hil view {d}` or `rerun {d}/*.rrd`.", ""]
 
 

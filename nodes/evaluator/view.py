@@ -16,13 +16,14 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 from nodes import paths
-from nodes.argtypes import port
+from nodes.argtypes import ip_address, port
 from nodes.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -149,7 +150,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="serve the rerun web viewer over HTTP and print its URL (hosts without a display)",
     )
     parser.add_argument(
-        "--bind", default="127.0.0.1", help="--web: address to listen on (default 127.0.0.1)"
+        "--bind",
+        type=ip_address,
+        default="127.0.0.1",
+        help="--web: IP address to listen on (default 127.0.0.1)",
     )
     parser.add_argument(
         "--web-port", type=port, default=9090, help="--web: HTTP port (default 9090)"
@@ -193,6 +197,8 @@ def serve_web(files: list[Path], bind: str, web_port: int, grpc_port: int) -> in
     import signal
     import tempfile
 
+    for flag, p in (("--web-port", web_port), ("--grpc-port", grpc_port)):
+        _check_free(flag, bind, p)
     cmd = web_command(files, bind, web_port, grpc_port)
     log.info("serving the web viewer: %s", shlex.join(cmd))
     with tempfile.TemporaryFile(mode="w+") as err:  # a pipe could fill up over hours
@@ -210,5 +216,25 @@ def serve_web(files: list[Path], bind: str, web_port: int, grpc_port: int) -> in
             signal.signal(signal.SIGTERM, stop)
         if rc not in (0, -signal.SIGTERM):
             err.seek(0)
-            raise UserError(f"the web viewer stopped ({rc}): {err.read()[-500:].strip()}")
+            raise UserError(f"the web viewer stopped ({rc}): {_last_error(err.read())}")
     return 0
+
+
+def _check_free(flag: str, bind: str, port_: int) -> None:
+    """UserError naming `flag` when `bind`:`port_` cannot be listened on (in use, or an
+    address of no interface here), before the viewer starts and its URL is printed."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((bind, port_))
+        except OSError as exc:
+            raise UserError(f"{flag} {port_}: cannot listen on {bind}: {exc.strerror}") from None
+
+
+def _last_error(text: str) -> str:
+    """The viewer's stderr as one line: its last error line, without terminal colours."""
+    lines = [ln.strip() for ln in re.sub(r"\x1b\[[0-9;]*m", "", text).splitlines() if ln.strip()]
+    errors = [ln for ln in lines if "error" in ln.lower()]
+    return (errors or lines or ["(no message)"])[-1][:300]
