@@ -447,6 +447,9 @@ def unpack_map(data: bytes | bytearray | memoryview) -> dict:
         raise DecodeError(f"malformed msgpack ({detail})") from None
     if type(obj) is not dict:
         raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
+    for key in obj:  # strict_map_key still lets bin keys through
+        if type(key) is not str:
+            raise DecodeError(f"malformed msgpack (a map key of type {type(key).__name__})")
     if "v" not in obj:
         raise DecodeError("missing field `v` (schema version)")
     version = obj["v"]

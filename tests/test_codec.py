@@ -178,6 +178,11 @@ def test_strings_are_bounded_and_typed():
         (b"\xc1", "malformed msgpack (FormatError)"),
         (b"\x93\x01\x02\x03", "expected a msgpack map, got list"),
         (b"\x81\x01\x02", "malformed msgpack"),  # int map key
+        # a valid measurement plus a bin key: every key must be a string
+        (
+            msgpack.packb({**msgpack.unpackb(encode(SAMPLES[0])), b"x": 2}),
+            "malformed msgpack (a map key of type bytes)",
+        ),
         (encode(SAMPLES[0]) + b"\x00", "malformed msgpack (ExtraData"),
         (encode(SAMPLES[0])[:-3], "malformed msgpack"),
         (b"\xff" * (MAX_PAYLOAD_BYTES + 1), "payload of 1025 bytes exceeds 1024"),

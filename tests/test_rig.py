@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 
@@ -413,3 +414,24 @@ def test_cpu_latency_qos_writes_zero_and_releases(tmp_path, monkeypatch):
         assert not qos.active
     with CpuLatencyQos(False) as qos:
         assert not qos.active
+
+
+def test_estimator_logs_each_runs_own_count_at_its_end(caplog):
+    service = EstimatorService("coulomb")
+
+    def end(run_id):
+        service.on_run(
+            "rig",
+            encode(RunControl(seq=0, event="end", run_id=run_id, dataset="x", samples=10,
+                              sample_period_s=0.1, initial_soc=0.8)),
+        )  # fmt: skip
+
+    with caplog.at_level(logging.INFO, logger="nodes.estimator.peer"):
+        for run_id, n in (("a", 5), ("b", 3)):
+            _start(service, run_id=run_id)
+            for k in range(n):
+                service.on_measurement("rig", _meas(k))
+            service.on_measurement("rig", _meas(n - 1))  # a repeat: answered from cache
+            end(run_id)
+    assert "run a ended after 5 estimates" in caplog.text
+    assert "run b ended after 3 estimates" in caplog.text

@@ -79,7 +79,8 @@ class RigState:
     last_time_s: float | None = None
     last_reply: bytes | None = None
     last_payload: bytes | None = None  # the last answered measurement (what `rehearse` replays)
-    answered: int = 0
+    answered: int = 0  # over the rig's life
+    run_answered_from: int = 0  # `answered` when the current run started
     resent: int = 0
     stale: int = 0
     before_start: int = 0
@@ -287,6 +288,7 @@ class EstimatorService:
                 state.last_seq = state.last_time_s = state.last_reply = None
                 state.last_payload = None
                 state.stored_time_s = None
+                state.run_answered_from = state.answered
                 state.last_seen_s = time.monotonic()
                 if resume:
                     state.resumed += 1
@@ -311,7 +313,12 @@ class EstimatorService:
                 self._store_state(rig, state, force=True)
                 state.run_id = None
                 self.runs_ended += 1
-                log.info("rig %s: run %s ended after %d estimates", rig, msg.run_id, state.answered)
+                log.info(
+                    "rig %s: run %s ended after %d estimates",
+                    rig,
+                    msg.run_id,
+                    state.answered - state.run_answered_from,
+                )
 
     def _store_state(self, rig: str, state: RigState, force: bool = False) -> None:
         """Store the rig's last estimate when a second of run time passed (see module doc)."""
