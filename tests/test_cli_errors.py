@@ -479,3 +479,37 @@ def test_a_udp_port_in_use_is_one_line(role, tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
     assert f"cannot bind UDP measurement socket to 127.0.0.1:{port}" in proc.stderr.splitlines()[-1]
+
+
+@pytest.mark.parametrize("module", ["identify", "derive_tables"])
+def test_the_cell_identification_names_a_bad_data_folder(module, tmp_path, capsys):
+    import importlib
+
+    main = importlib.import_module(f"nodes.plant.{module}").main
+    out = ["--out", str(tmp_path / ("x.json" if module == "identify" else "dt"))]
+    for data, needle in ((tmp_path / "nope", "not a folder"), (tmp_path, "C20DisCh_parsed.csv")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--data", str(data), *out])
+        assert exc.value.code == 2
+        line = capsys.readouterr().err.strip().splitlines()[-1]
+        assert str(data) in line and needle in line, line
+
+
+def test_train_refuses_an_infinite_option_and_names_a_constant_input(tmp_path, capsys):
+    rows = ["time_s,current_A,voltage_V,temperature_C,soc,current_true_A"]
+    rows += [
+        f"{0.1 * k:.1f},{k % 7 - 3},{50 - 0.01 * k},25.0,{0.8 - 1e-5 * k},0" for k in range(40)
+    ]
+    data = tmp_path / "flat.csv"
+    data.write_text("\n".join(rows) + "\n")
+    base = ["train", "--layout", "1", "--data", str(data), "--out", str(tmp_path / "m.json")]
+    fails([*base, "--loop-tau-s", "inf"], capsys, "--loop-tau-s", "'inf'")
+    fails([*base, "--epochs", "1", "--replay", "0", "--replay-checks", "0", "--no-progress"],
+          capsys, "temperature_C", "--no-temperature")  # fmt: skip
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_plant_checks_its_stats_file_before_the_run(tmp_path, capsys):
+    fails(["plant", "--cycle", "us06", "--stats-json", str(tmp_path)], capsys, "--stats-json")
+    missing = tmp_path / "no" / "s.json"
+    fails(["plant", "--cycle", "us06", "--stats-json", str(missing)], capsys, "--stats-json")

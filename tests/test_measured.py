@@ -107,6 +107,16 @@ def test_validate_plant_against_itself_is_exact():
     assert np.max(np.abs(s["model_temperature_C"][1:] - temp[1:])) < 1e-9
 
 
+def test_validate_plant_on_a_dataset_uses_the_current_that_flowed(dataset_dir, capsys):
+    """A generated dataset's sensor current carries an offset (0.3 A on test A, seed 0); the
+    plant that made the file is driven by the true current and reproduces it."""
+    path = dataset_dir / "test_a.csv"
+    assert abs(np.mean(load_csv(path).current_A - load_csv(path).current_true_A)) > 0.1
+    assert main(["validate-plant", "--data", str(path), "--json", "--no-figure"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["voltage_rmse_V"] < 1e-3 and abs(res["soc_end_error"]) < 1e-9, res
+
+
 @pytest.mark.skipif(not SHARED.is_dir(), reason="measured LG HG2 cycles not here")
 def test_every_shipped_measured_cycle_reads():
     for path in sorted(SHARED.glob("*/*.csv")):

@@ -30,7 +30,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from nodes import paths  # noqa: E402
-from nodes.argtypes import int_at_least  # noqa: E402
+from nodes.argtypes import finite_float, int_at_least  # noqa: E402
 from nodes.errors import UserError  # noqa: E402
 from nodes.runtime import check_output_file  # noqa: E402
 
@@ -41,7 +41,7 @@ TRAIN_OPTIONS = (
     (
         "loop_tau_s",
         "--loop-tau-s",
-        float,
+        finite_float,
         "structured: time constant [s] with which the loop pulls an error back (default 300; "
         "recovery from 0.1 off takes about 1.6×)",
     ),
@@ -67,32 +67,32 @@ TRAIN_OPTIONS = (
     (
         "tau_s",
         "--tau-s",
-        float,
+        finite_float,
         "observer: time constant [s] with which a fed-back SOC error near the truth is pulled back "
         "(default 1000)",
     ),
     (
         "band",
         "--band",
-        float,
+        finite_float,
         "observer: |error| [fraction] beyond which the fast pull acts (default 0.01)",
     ),
     (
         "tau_band_s",
         "--tau-band-s",
-        float,
+        finite_float,
         "observer: time constant [s] of the fast pull (default 400)",
     ),
     (
         "feedback_offset",
         "--feedback-offset",
-        float,
+        finite_float,
         "observer: largest fed-back SOC error trained on [fraction] (default 0.15)",
     ),
     (
         "exact_weight",
         "--exact-weight",
-        float,
+        finite_float,
         "observer: weight of the rows fed back the true SOC (default 1)",
     ),
 )
@@ -104,8 +104,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=int,
         choices=(1, 2),
         required=True,
-        help="network layout: 1 (I, V; 11 neurons) or 2 (I, V and 500-sample "
-        "means, delays 0:1 / 1:2; 6 neurons)",
+        help="network layout: 1 (I, V, T; 11 neurons) or 2 (I, V, T and the 500-sample "
+        "means of I and V, delays 0:1 / 1:2; 6 neurons); --no-temperature drops T",
     )
     parser.add_argument(
         "--data",
@@ -339,13 +339,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         path = args.data[0]
         data_info = {"file": path.name, "sha256": file_sha256(path), "samples": ds.n}
-        model = train_narx(
-            arch,
-            ds.time_s,
-            Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.current_true_A),
-            cfg,
-            data_info,
-        )
+        try:
+            model = train_narx(
+                arch,
+                ds.time_s,
+                Record(ds.current_A, ds.voltage_V, ds.temperature_C, ds.soc, ds.current_true_A),
+                cfg,
+                data_info,
+            )
+        except ValueError as exc:  # the data's (check_scaling), as on the cell path
+            raise UserError(str(exc)) from None
         fit = model.training["train_record_closed_loop"]
     seconds = time.perf_counter() - t0
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs

@@ -37,6 +37,7 @@ from training.train import (
     TrainConfig,
     _fit_structured,
     _Scaled,
+    check_scaling,
     model_from_theta,
     run_closed_loop,
 )
@@ -146,6 +147,7 @@ def train_measured(
     x_min = np.min([r.min(axis=0) for r in raws], axis=0)
     x_max = np.max([r.max(axis=0) for r in raws], axis=0)
     y_min, y_max = 0.0, 1.0
+    check_scaling(arch, x_min, x_max, y_min, y_max)
 
     def scaled(recs) -> list[_Scaled]:
         return [

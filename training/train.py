@@ -545,6 +545,24 @@ def model_from_theta(arch, theta: np.ndarray, scaling: tuple, **fields) -> NarxM
     )
 
 
+def check_scaling(arch, x_min, x_max, y_min: float, y_max: float) -> None:
+    """ValueError naming each input (or the SOC) that is constant over the training data: a
+    network cannot scale it to [-1, 1]. `x_min`/`x_max`: shape (len(arch.inputs),)."""
+    flat = [
+        f"{name} (always {lo:g})"
+        for name, lo, hi in zip(arch.inputs, x_min, x_max, strict=True)
+        if not hi > lo
+    ]
+    if not y_max > y_min:
+        flat.append(f"the reference SOC (always {y_min:g})")
+    if flat:
+        hint = " (--no-temperature drops it)" if "temperature_C" in " ".join(flat) else ""
+        raise ValueError(
+            f"the training data has a constant {', '.join(flat)}: a network cannot scale it"
+            f"{hint}; train on data where it varies"
+        )
+
+
 def train_narx(
     arch: NarxArchitecture,
     time_s,
@@ -562,8 +580,7 @@ def train_narx(
     raw = input_series(arch, record.current_A, record.voltage_V, record.temperature_C)
     x_min, x_max = raw.min(axis=0), raw.max(axis=0)
     y_min, y_max = float(soc.min()), float(soc.max())
-    if np.any(x_max <= x_min) or y_max <= y_min:
-        raise ValueError("training data has a constant input or SOC: cannot scale to [-1, 1]")
+    check_scaling(arch, x_min, x_max, y_min, y_max)
     ys = scale(soc, y_min, y_max)
     recs = [
         _Scaled(arch, (x_min, x_max), record.current_A, record.voltage_V, record.temperature_C, ys)

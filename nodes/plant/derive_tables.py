@@ -140,14 +140,23 @@ def characterisation_tests(data_dir: Path):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="identify the plant's cell model (old name)")
+    p = argparse.ArgumentParser(
+        prog="python -m nodes.plant.derive_tables",
+        description="identify the plant's cell model (old name)",
+    )
     p.add_argument("--data", type=Path, required=True, help="LG HG2 folder")
     p.add_argument(
-        "--out", type=Path, default=Path(__file__).parent / "data", help="folder of cell_model.json"
+        "--out",
+        type=Path,
+        default=Path(__file__).parent / "data",
+        help="folder of cell_model.json (default: the package's own, whose shipped file the "
+        "identification reproduces byte for byte)",
     )
     args = p.parse_args(argv)
     from nodes.plant import identify
 
+    if not args.data.is_dir():
+        p.error(f"bad --data {str(args.data)!r}: not a folder")
     args.out.mkdir(parents=True, exist_ok=True)
     return identify.main(["--data", str(args.data), "--out", str(args.out / "cell_model.json")])
 

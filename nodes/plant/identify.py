@@ -87,10 +87,19 @@ def _load_raw(path: Path) -> dict:
 
 
 def char_files(data: Path, name: str):
+    """The C/20 discharge and HPPC tests of ``data/characterization/<name>``; FileNotFoundError
+    naming the folder and the file pattern missing there."""
     folder = data / "characterization" / name
-    return _load_raw(sorted(folder.glob("*C20DisCh_parsed.csv"))[0]), _load_raw(
-        sorted(folder.glob("*HPPC_parsed.csv"))[0]
-    )
+    found = []
+    for pattern in ("*C20DisCh_parsed.csv", "*HPPC_parsed.csv"):
+        hits = sorted(folder.glob(pattern))
+        if not hits:
+            raise FileNotFoundError(
+                f"--data {data}: no {pattern} in {folder} (the LG HG2 folder has "
+                "characterization/ and drive_cycles/)"
+            )
+        found.append(_load_raw(hits[0]))
+    return tuple(found)
 
 
 def cycle_path(data: Path, temp: float, stem: str) -> Path:
@@ -580,8 +589,17 @@ def main(argv=None):
     )
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    p, _ = identify(a.data, a.structure)
-    a.out.write_text(json.dumps(p, indent=1) + "\n")
+    from nodes.errors import UserError
+    from nodes.runtime import check_output_file
+
+    try:  # before the identification, which takes a minute
+        check_output_file(a.out, f"bad --out {str(a.out)!r}", suffix=".json")
+        if not a.data.is_dir():
+            raise UserError(f"bad --data {str(a.data)!r}: not a folder")
+        p, _ = identify(a.data, a.structure)
+        a.out.write_text(json.dumps(p, indent=1) + "\n")
+    except (UserError, OSError) as exc:
+        ap.error(str(exc))
     print(a.out)
     return 0
 

@@ -54,6 +54,7 @@ from nodes.runtime import (
     Pacer,
     StopFlag,
     add_low_latency_arg,
+    check_output_file,
     percentiles,
     write_ready_file,
 )
@@ -564,6 +565,8 @@ def _run_from_args(args: argparse.Namespace) -> Dataset:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.stats_json:  # before the run, which may take hours
+        check_output_file(args.stats_json, f"bad --stats-json {args.stats_json!r}")
     plant_run = _run_from_args(args)
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="plant") as transport:
@@ -584,5 +587,8 @@ def run(args: argparse.Namespace) -> int:
         stats["streams"] = transport.stats()  # per stream: received, rejected, ...
     log.info("plant done: %s", json.dumps(stats))
     if args.stats_json:
-        Path(args.stats_json).write_text(json.dumps(stats, indent=2) + "\n")
+        try:
+            Path(args.stats_json).write_text(json.dumps(stats, indent=2) + "\n")
+        except OSError as exc:  # the folder went away during the run: the stats are logged above
+            raise UserError(f"bad --stats-json {args.stats_json!r}: {exc.strerror}") from None
     return 0

@@ -50,7 +50,9 @@ def validate_plant(ds: Dataset, params=None, ambient_C: float | None = None) -> 
     soc_model = np.empty(n)
     # row 0 is the starting state, at rest: the model's open-circuit voltage
     v_model[0], t_model[0], soc_model[0] = pack.open_circuit_voltage_V, t0, soc0
-    cur = (ds.current_A * scale_I).tolist()
+    # the current that flowed: a dataset CSV's sensor reading (current_A) carries the sensor's
+    # offset and gain, which would drift the model away; in a measured file both are the same
+    cur = (ds.current_true_A * scale_I).tolist()
     steps = np.diff(ds.time_s).tolist()
     advance = pack._advance  # inputs are checked finite by the reader; steps > 0 likewise
     for k in range(1, n):
