@@ -203,11 +203,11 @@ static int read_map(const uint8_t *data, size_t len, field *fields, int n_fields
         return -1;
     }
     for (k = 0; k < top.n; k++) {
-        if (read_obj(&r, &key) || (key.t != T_STR && key.t != T_BIN)) goto malformed;
+        /* a message's own keys are str (nested maps, as msgpack's strict_map_key: str or bin) */
+        if (read_obj(&r, &key) || key.t != T_STR) goto malformed;
         if (read_obj(&r, &value)) goto malformed;
         if ((value.t == T_ARRAY || value.t == T_MAP) && skip_contents(&r, &value, 2))
             goto malformed;
-        if (key.t != T_STR) continue;
         for (f = 0; f < n_fields; f++) {
             if (strlen(fields[f].name) == key.n && !memcmp(fields[f].name, key.s, key.n)) {
                 fields[f].value = value;
