@@ -478,13 +478,26 @@ def test_two_shards_answer_every_measurement_once_and_fail_over(tmp_path):
                 if len({s for s, _, _ in client.got[r]}) != len(client.got[r])
             ]
         assert dup == []
+        # now shard 1 is killed: the returned shard 2, which came up after every run start,
+        # knows shard 1's rigs from its handoff (`known`) and takes them over
+        s1.send_signal(signal.SIGKILL)
+        s1.wait(10)
+        for _ in range(30):
+            client.send_tick()
+            time.sleep(0.1)
+        last = client.tick - 1
+        if not wait_until(lambda: client.answered(last) == 200, 10):
+            missing = [r for r in client.rigs if all(s != last for s, _, _ in client.got[r])]
+            pytest.fail(f"{len(missing)} rigs unanswered after shard 1 died\n{_stop(s2)}")
+        with client.lock:
+            assert all(len({s for s, _, _ in g}) == len(g) for g in client.got.values())
     finally:
         if client:
             client.close()
         out1 = _stop(s1)
         out2 = _stop(s2)
     stats = json.loads(out2.split("estimator done: ", 1)[1].split(" transport ")[0])
-    assert stats["taken"] > 50 and stats["answered"] > 0, out2  # the returned shard serves again
+    assert stats["taken"] > 150 and stats["answered"] > 0, out2  # its own rigs, then shard 1's
     assert "handed over" in out1, out1
 
 

@@ -116,8 +116,11 @@ class FleetPeer:
             raise ValueError("not a handoff message")
         rigs = obj.get("rigs")
         gateways = obj.get("gateways", {})
+        known = obj.get("known", {})
         if not isinstance(rigs, dict):
             raise ValueError("bad handoff `rigs`")
+        if not isinstance(known, dict):
+            raise ValueError("bad handoff `known`")
         if not isinstance(gateways, dict) or not all(isinstance(g, str) for g in gateways):
             raise ValueError("bad handoff `gateways`")
         with self._lock:
@@ -130,6 +133,18 @@ class FleetPeer:
                         mine[key] = self.fleet.adopt(key, record)
                     except (TypeError, ValueError) as exc:
                         raise ValueError(f"bad handoff entry for {key!r}: {exc}") from None
+            # the runs of rigs another shard keeps: a shard that came up after their starts
+            # knows them, follows their estimates and can take them over if that shard goes
+            for key, record in known.items():
+                if not isinstance(key, str) or not isinstance(record, list) or len(record) != 9:
+                    raise ValueError("bad handoff `known` entry")
+                # unserved here until the ring gives them to this shard (this shard's ring
+                # may not hold the sender yet: its join grace keeps them unserved meanwhile)
+                if key not in self.fleet.rigs:
+                    try:
+                        self.fleet.adopt(key, record)
+                    except (TypeError, ValueError) as exc:
+                        raise ValueError(f"bad handoff `known` entry {key!r}: {exc}") from None
             self._handed.update(mine)
             self.handoffs_received += len(mine)
             taken = 0
@@ -143,6 +158,7 @@ class FleetPeer:
 
     def _apply_ring(self) -> None:
         with self._lock:
+            joined = not set(self._live) <= set(self.ring.live)
             self.ring.set_live(self._live)
             released = [
                 k
@@ -150,6 +166,9 @@ class FleetPeer:
                 if r.slot is not None and not self.owns(r.route)
             ]
             states = {k: self.fleet.export(k) for k in released}
+            # a shard that joined may have missed the run starts of the rigs kept here
+            kept = [k for k, r in self.fleet.rigs.items() if r.slot is not None] if joined else []
+            known = {k: self.fleet.export(k) for k in kept if k not in states}
             gw_states = {
                 name: gw.export()
                 for name, gw in self.fleet.gateways.items()
@@ -160,10 +179,13 @@ class FleetPeer:
                 self._handed.clear()
                 self._handed_gateways.clear()
         handoff = {k: v for k, v in states.items() if v is not None}
-        if handoff or gw_states:
+        known = {k: v for k, v in known.items() if v is not None}
+        if handoff or gw_states or known:
             msg = {"v": 1, "type": "handoff", "from": self.ring.me, "rigs": handoff}
             if gw_states:
                 msg["gateways"] = gw_states
+            if known:
+                msg["known"] = known
             self._handoff_pub.put(msgpack.packb(msg))
             self.handoffs_sent += len(handoff) + sum(len(g["slot"]) for g in gw_states.values())
         if moved["taken"] or moved["released"]:
@@ -202,8 +224,7 @@ class FleetPeer:
                 return
             self._busy = True
         try:
-            self.inline_steps += 1
-            self._step([row], locked=True)
+            self.inline_steps += self._step([row], locked=True)
         finally:
             with self._cond:
                 self._busy = False
@@ -285,9 +306,9 @@ class FleetPeer:
                 with self._cond:
                     self._busy = False
 
-    def _step(self, rows: list[Row], locked: bool = False) -> None:
-        """Step `rows` and publish their answers; `locked`: the caller holds the fleet's lock
-        (released here)."""
+    def _step(self, rows: list[Row], locked: bool = False) -> int:
+        """Step `rows` and publish their answers (how many is returned); `locked`: the caller
+        holds the fleet's lock (released here)."""
         t0 = time.perf_counter_ns()
         if not locked:
             self._lock.acquire()
@@ -304,6 +325,7 @@ class FleetPeer:
                 )
             except Exception:  # session closing, or a bug: never kill the stepper
                 log.exception("rig %s: publishing the estimate failed", a.key)
+        return len(answers)
 
     # --- the loop ----------------------------------------------------------------------------
     def serve(self, stop: StopFlag, runs: int = 0, ready_file: str | None = None) -> None:
