@@ -150,6 +150,14 @@ def user_path_error(exc: OSError, args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C before a command's own handling (e.g. while importing)
+        print("soc-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     argv = join_dash_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv)
     try:

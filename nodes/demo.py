@@ -31,8 +31,10 @@ import argparse
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -49,6 +51,25 @@ log = logging.getLogger(__name__)
 
 DATASETS = ("test_a", "test_b")
 LAYOUTS = ("layout1", "layout2")
+
+
+class _term_as_interrupt:
+    """While alive, SIGTERM raises KeyboardInterrupt in the main thread (as Ctrl-C does);
+    `restore` puts the previous handler back. Off the main thread it does nothing."""
+
+    def __init__(self) -> None:
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._raise)
+
+    @staticmethod
+    def _raise(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._previous = None
 
 
 def find_dataset(data_dir: Path, name: str) -> Path:
@@ -265,63 +286,78 @@ def run(args: argparse.Namespace) -> int:
     low = ["--low-latency"] if args.low_latency else []
     eval_args += low
     plant_stats: list[dict] = []
-    evaluator = Peer("evaluator", [*eval_args, *rig.args("evaluator")], log_dir=logs)
+    interrupted = False
+    # SIGTERM as Ctrl-C: the peers are stopped in order and the summary completed
+    on_term = _term_as_interrupt()
     try:
-        evaluator.wait_ready()
-        for layout in args.layouts:
-            if layout in programs:  # the generated C (same UDP options)
-                estimator = Peer(
-                    "estimator",
-                    rig.args("estimator"),
-                    log_dir=logs,
-                    program=[str(programs[layout])],
-                )
-            else:
-                estimator = Peer(
-                    "estimator",
-                    ["--model", layout, *low, *rig.args("estimator", fresh_port=True)],
-                    log_dir=logs,
-                )
-            try:
-                estimator.wait_ready()
-                for name, path in files.items():
-                    # a layout given as an artifact path is named by its file
-                    tag = Path(layout).stem if os.sep in layout else layout
-                    stats_path = logs / f"plant-{tag}-{name}.json"
-                    plant_args = [
-                        "--data",
-                        str(path),
-                        "--pace",
-                        str(run_pace),
-                        "--stats-json",
-                        str(stats_path),
-                        *data_flags,
-                        *low,
-                        *rig.args("plant"),
-                    ]
-                    if args.limit:
-                        plant_args += ["--limit", str(args.limit)]
-                    print(
-                        f"run: {layout} on {name} over {args.transport} ({run_pace})",
-                        file=sys.stderr,
+        evaluator = Peer("evaluator", [*eval_args, *rig.args("evaluator")], log_dir=logs)
+        try:
+            evaluator.wait_ready()
+            for layout in args.layouts:
+                if layout in programs:  # the generated C (same UDP options)
+                    estimator = Peer(
+                        "estimator",
+                        rig.args("estimator"),
+                        log_dir=logs,
+                        program=[str(programs[layout])],
                     )
-                    plant = Peer("plant", plant_args, log_dir=logs, quiet=False)
-                    rc = plant.wait()
-                    if rc != 0:
-                        raise UserError(
-                            f"plant failed ({rc}) on {layout}/{name}; see "
-                            f"{plant.log_path}:\n{plant.tail()}"
+                else:
+                    estimator = Peer(
+                        "estimator",
+                        ["--model", layout, *low, *rig.args("estimator", fresh_port=True)],
+                        log_dir=logs,
+                    )
+                try:
+                    estimator.wait_ready()
+                    for name, path in files.items():
+                        # a layout given as an artifact path is named by its file
+                        tag = Path(layout).stem if os.sep in layout else layout
+                        stats_path = logs / f"plant-{tag}-{name}.json"
+                        plant_args = [
+                            "--data",
+                            str(path),
+                            "--pace",
+                            str(run_pace),
+                            "--stats-json",
+                            str(stats_path),
+                            *data_flags,
+                            *low,
+                            *rig.args("plant"),
+                        ]
+                        if args.limit:
+                            plant_args += ["--limit", str(args.limit)]
+                        print(
+                            f"run: {layout} on {name} over {args.transport} ({run_pace})",
+                            file=sys.stderr,
                         )
-                    plant_stats.append(
-                        {"layout": layout, "dataset": name, **json.loads(stats_path.read_text())}
-                    )
-            finally:
-                estimator.stop()
-        rc = evaluator.wait(timeout_s=120)
-        if rc != 0:
-            raise UserError(f"evaluator failed ({rc}); see {evaluator.log_path}")
+                        plant = Peer("plant", plant_args, log_dir=logs, quiet=False)
+                        try:
+                            rc = plant.wait()
+                        finally:  # interrupted: the plant ends its run first
+                            plant.stop()
+                        if rc != 0:
+                            raise UserError(
+                                f"plant failed ({rc}) on {layout}/{name}; see "
+                                f"{plant.log_path}:\n{plant.tail()}"
+                            )
+                        plant_stats.append(
+                            {
+                                "layout": layout,
+                                "dataset": name,
+                                **json.loads(stats_path.read_text()),
+                            }
+                        )
+                finally:
+                    estimator.stop()
+            rc = evaluator.wait(timeout_s=120)
+            if rc != 0:
+                raise UserError(f"evaluator failed ({rc}); see {evaluator.log_path}")
+        finally:
+            evaluator.stop()
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
-        evaluator.stop()
+        on_term.restore()
     info, rows = load_summary(out_dir)
     info.update(
         run=out_dir.name,
@@ -334,6 +370,13 @@ def run(args: argparse.Namespace) -> int:
         plant=plant_stats,
     )
     write_summary(out_dir, rows, info)
+    if interrupted:
+        print(
+            f"soc-hil demo: interrupted with {len(plant_stats)} of {n_runs} runs finished; "
+            f"what ran is in {out_dir} (soc-hil report {out_dir} for its report)",
+            file=sys.stderr,
+        )
+        return 130
     if not args.no_report:
         write_report(out_dir)
     print(text_table5(rows))

@@ -254,3 +254,54 @@ def test_demo_runs_a_layout_given_as_an_artifact_path(data_dir, tmp_path):
     hil = [r for r in json.loads((out / "summary.json").read_text())["runs"] if r["mode"] == "hil"]
     assert len(hil) == 1 and hil[0]["received"] == 300 and hil[0]["identical_to_sim"]
     assert (out / "logs" / "plant-my_layout-test_a.json").is_file()
+
+
+@pytest.mark.timeout(180)
+def test_sigterm_to_the_demo_stops_its_peers_and_completes_the_summary(data_dir, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [*CLI, "demo", "--data-dir", str(data_dir), "--pace", "20x", "--limit", "1500",
+         "--layouts", "coulomb", "--datasets", "test_a", "test_b", "--out", str(out),
+         "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        assert wait_until(lambda: (out / "coulomb_test_a.rrd").exists(), 90)
+        time.sleep(1.0)
+        ps = ["pgrep", "-P", str(proc.pid)]
+        children = subprocess.run(ps, capture_output=True, text=True).stdout.split()
+        assert len(children) >= 2, children  # the evaluator, the estimator, a plant
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err.strip().splitlines()[-1], err
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"run", "pace", "transport", "models", "datasets", "plant"} <= set(summary)
+    alive = [c for c in children if Path(f"/proc/{c}").exists()]
+    assert alive == [], alive  # its peers were stopped, none left behind
+
+
+@pytest.mark.timeout(60)
+def test_a_plant_waiting_for_its_peers_stops_on_sigterm(tmp_path):
+    from nodes.transport import free_udp_port_base
+
+    plant = subprocess.Popen(
+        [*CLI, "plant", "--cycle", "us06", "--transport", "udp", "--udp-port-base",
+         str(free_udp_port_base()), "--wait-s", "30"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(3.0)
+        t0 = time.monotonic()
+        plant.send_signal(signal.SIGTERM)
+        _, err = plant.communicate(timeout=20)
+    finally:
+        if plant.poll() is None:
+            plant.kill()
+    assert time.monotonic() - t0 < 5.0
+    assert plant.returncode == 130, err
+    assert "stopped before the run started" in err and "nobody subscribed" not in err, err

@@ -37,6 +37,7 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,6 +79,10 @@ def run_from_csv(path: str | Path, limit: int | None = None) -> Dataset:
     return require_reference(load_csv(path), "soc-hil plant").head(limit)
 
 
+class Stopped(Exception):
+    """Ctrl-C/SIGTERM before the run began: nothing was sent."""
+
+
 @dataclass
 class PlantStats:
     samples: int = 0
@@ -99,7 +104,7 @@ class PlantStats:
             "answered": self.answered,
             "unsent": self.unsent,
             "wall_s": self.wall_s,
-            "samples_per_s": self.samples / self.wall_s if self.wall_s > 0 else None,
+            "samples_per_s": self.sent / self.wall_s if self.wall_s > 0 else None,
             "rtt_us": percentiles(rtt_us),
         }
 
@@ -356,8 +361,21 @@ def publish_run(
     # evaluator's included; without an evaluator, from one listener of the measurements (the
     # estimator: a peer with a wrong key answers no probe)
     streams = ("measurement", "reference", "run") if expect_evaluator else ("measurement",)
+
+    def waited(check: Callable[[float], bool]) -> bool:
+        """`check(timeout_s)` in slices up to `wait_s`, so that Ctrl-C/SIGTERM ends the wait."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            left = deadline - time.monotonic()
+            if check(max(0.0, min(0.2, left))):
+                return True
+            if stop is not None and stop.is_set():
+                raise Stopped("stopped before the run started (still waiting for its peers)")
+            if left <= 0.2:
+                return False
+
     for stream in streams:
-        if not transport.wait_for_subscribers(stream, wait_s, every=expect_evaluator):
+        if not waited(lambda t, s=stream: transport.wait_for_subscribers(s, t, expect_evaluator)):
             raise UserError(
                 f"nobody subscribed to {stream!r} on rig {transport.rig!r} within "
                 f"{wait_s:g} s (start the estimator/evaluator; check --connect, or over UDP "
@@ -366,7 +384,7 @@ def publish_run(
     # A peer declares its liveliness token after all its subscriptions: seeing it means the
     # peer is fully up (no-op over UDP, where the probes above did that).
     for role in ("estimator", "evaluator") if expect_evaluator else ("estimator",):
-        if not transport.wait_for_alive(role, wait_s):
+        if not waited(lambda t, r=role: transport.wait_for_alive(r, t)):
             raise UserError(f"no {role} alive on rig {transport.rig!r} within {wait_s:g} s")
 
     def control(event: str, seq: int) -> None:
@@ -571,19 +589,23 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     with CpuLatencyQos(args.low_latency), open_transport(args, role="plant") as transport:
         write_ready_file(args.ready_file)
-        stats = publish_run(
-            transport,
-            plant_run,
-            pace=args.pace,
-            initial_soc=args.initial_soc,
-            run_id=args.run_id,
-            lockstep_timeout_s=args.lockstep_timeout_s,
-            retries=args.retries,
-            wait_s=args.wait_s,
-            stop=stop,
-            progress=not args.no_progress,
-            expect_evaluator=not args.without_evaluator,
-        )
+        try:
+            stats = publish_run(
+                transport,
+                plant_run,
+                pace=args.pace,
+                initial_soc=args.initial_soc,
+                run_id=args.run_id,
+                lockstep_timeout_s=args.lockstep_timeout_s,
+                retries=args.retries,
+                wait_s=args.wait_s,
+                stop=stop,
+                progress=not args.no_progress,
+                expect_evaluator=not args.without_evaluator,
+            )
+        except Stopped as exc:
+            log.warning("%s", exc)
+            return 130
         stats["streams"] = transport.stats()  # per stream: received, rejected, ...
     log.info("plant done: %s", json.dumps(stats))
     if args.stats_json:
