@@ -20,6 +20,7 @@ A thin loop around `nodes.estimator.fleet` (see docs/fleet.md):
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -43,6 +44,8 @@ log = logging.getLogger(__name__)
 
 #: a (re)joining shard serves nothing for this long [s]: the rigs' holders see its token first
 JOIN_GRACE_S = 1.0
+#: a handoff to a shard that joined is published again this much later [s] (within its grace)
+HANDOFF_REPEAT_S = 0.4
 #: how often idle rigs are looked for [s]
 EXPIRE_EVERY_S = 1.0
 #: a measurement this soon after the previous one queues for the stepping thread [s], else
@@ -85,6 +88,8 @@ class FleetPeer:
         self._joined_s: float | None = None
         self._handed: dict[str, tuple[int, float, float]] = {}
         self._handed_gateways: set[str] = set()  # gateways handed to this shard (in its grace)
+        self._handoff_n = 0  # handoffs this shard published
+        self._handoffs_seen: collections.deque = collections.deque(maxlen=64)  # (from, n)
         self.handoffs_sent = 0
         self.handoffs_received = 0
 
@@ -114,6 +119,11 @@ class FleetPeer:
         obj = msgpack.unpackb(payload, raw=False)
         if not isinstance(obj, dict) or obj.get("type") != "handoff" or obj.get("v") != 1:
             raise ValueError("not a handoff message")
+        tag = (obj.get("from"), obj.get("n"))
+        if tag[1] is not None:
+            if tag in self._handoffs_seen:
+                return  # a repeat of one already applied
+            self._handoffs_seen.append(tag)
         rigs = obj.get("rigs")
         gateways = obj.get("gateways", {})
         known = obj.get("known", {})
@@ -181,12 +191,20 @@ class FleetPeer:
         handoff = {k: v for k, v in states.items() if v is not None}
         known = {k: v for k, v in known.items() if v is not None}
         if handoff or gw_states or known:
+            self._handoff_n += 1
             msg = {"v": 1, "type": "handoff", "from": self.ring.me, "rigs": handoff}
+            msg["n"] = self._handoff_n  # with `from`, tells a repeated handoff apart
             if gw_states:
                 msg["gateways"] = gw_states
             if known:
                 msg["known"] = known
-            self._handoff_pub.put(msgpack.packb(msg))
+            payload = msgpack.packb(msg)
+            self._handoff_pub.put(payload)
+            if joined:  # again within the joiner's grace, should the first put beat its
+                # subscription to this peer (adopting a handoff twice changes nothing)
+                timer = threading.Timer(HANDOFF_REPEAT_S, self._put_handoff, (payload,))
+                timer.daemon = True
+                timer.start()
             self.handoffs_sent += len(handoff) + sum(len(g["slot"]) for g in gw_states.values())
         if moved["taken"] or moved["released"]:
             log.warning(
@@ -196,6 +214,12 @@ class FleetPeer:
                 len(moved["released"]),
                 sorted(self.ring.live),
             )
+
+    def _put_handoff(self, payload: bytes) -> None:
+        try:
+            self._handoff_pub.put(payload)
+        except Exception:  # the session closing meanwhile: the joiner has its first copy
+            log.debug("repeating the handoff failed", exc_info=True)
 
     # --- streams -----------------------------------------------------------------------------
     def _on_run(self, rig: str, payload: bytes) -> None:
