@@ -49,3 +49,10 @@ class Inbox:
     def wait(self, n: int, timeout_s: float = 10.0) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: len(self.messages) >= n, timeout_s)
+
+
+def estimator_done_stats(log_text: str) -> dict:
+    """The counts of an estimator's final ``estimator done: {...} transport {...}`` log line."""
+    import json
+
+    return json.loads(log_text.split("estimator done: ", 1)[1].split(" transport ", 1)[0])

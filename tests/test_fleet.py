@@ -25,6 +25,7 @@ from nodes.fleet import (
 )
 from nodes.launcher import Peer
 from nodes.transport import free_tcp_ports
+from tests.helpers import estimator_done_stats
 
 ZENOH = ["--transport", "zenoh", "--mode", "peer", "--no-multicast-scouting"]
 FLEET_ESTIMATOR = importlib.util.find_spec("nodes.estimator.fleet_peer") is not None and (
@@ -275,6 +276,6 @@ def test_a_gateway_announces_its_rigs_again_to_a_restarted_estimator(tmp_path):
     assert result["starts_resent"] >= 30, result
     assert result["duplicates"] == 0 and result["dropped_by_estimator"] > 0, result
     log = second.log_path.read_text()
-    stats = json.loads(log.split("estimator done: ", 1)[1].split(" transport ")[0])
+    stats = estimator_done_stats(log)
     assert stats["runs_started"] == 30, stats  # the rigs' starts, sent again
     assert stats["answered"] >= 30 * 20, stats  # at least 2 s of every rig served again

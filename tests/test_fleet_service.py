@@ -21,7 +21,7 @@ from codec import Decoder, Estimate, Measurement, RunControl, encode
 from nodes.estimator import make_estimator
 from nodes.estimator.fleet import FleetEstimator, Row, ShardRing
 from nodes.transport import free_tcp_ports
-from tests.helpers import wait_until
+from tests.helpers import estimator_done_stats, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -359,7 +359,7 @@ def test_one_estimator_serves_every_matching_rig_once_exactly_as_alone(tmp_path)
             client.close()
         out = _stop(est)
     assert "estimator done" in out, out
-    stats = json.loads(out.split("estimator done: ", 1)[1].split(" transport ", 1)[0])
+    stats = estimator_done_stats(out)
     # a measurement that found the service idle was answered on the receiving thread, the
     # others (a tick's 20 arrive at once) queued and were stepped in batches
     assert 0 < stats["inline_steps"] < 1200 and stats["answered"] == 1200, stats
@@ -496,7 +496,7 @@ def test_two_shards_answer_every_measurement_once_and_fail_over(tmp_path):
             client.close()
         out1 = _stop(s1)
         out2 = _stop(s2)
-    stats = json.loads(out2.split("estimator done: ", 1)[1].split(" transport ")[0])
+    stats = estimator_done_stats(out2)
     assert stats["taken"] > 150 and stats["answered"] > 0, out2  # its own rigs, then shard 1's
     assert "handed over" in out1, out1
 
@@ -589,7 +589,7 @@ def test_a_gateway_fails_over_and_moves_back_to_its_returning_shard(tmp_path):
             client.close()
         out1 = _stop(s1)
         out2 = _stop(s2)
-    stats = json.loads(out2.split("estimator done: ", 1)[1].split(" transport ")[0])
+    stats = estimator_done_stats(out2)
     assert stats["taken"] >= 1 and stats["answered"] >= 20 * n, out2  # the returned shard
     assert stats["handoffs_received"] == n, out2
     assert "handed over" in out1, out1
@@ -672,10 +672,7 @@ def test_two_shards_on_two_hosts_behind_a_router(tmp_path):
     assert sorted(got) == [f"{prefix}-{i:03d}" for i in range(50)]
     bad = {r: seqs for r, seqs in got.items() if seqs != list(range(30))}
     assert not bad, f"{json.dumps(bad)}\n" + "\n".join(logs)
-    answered = [
-        json.loads(log.split("estimator done: ", 1)[1].split(" transport ")[0])["answered"]
-        for log in logs
-    ]
+    answered = [estimator_done_stats(log)["answered"] for log in logs]
     assert sum(answered) == 50 * 30 and min(answered) > 0, answered
 
 
