@@ -249,8 +249,13 @@ def estimator_programs(args: argparse.Namespace) -> dict[str, Path]:
             want = make_estimator(model).model_id
         except (ValueError, FileNotFoundError) as exc:
             raise UserError(f"{what}: {exc}") from None
+        if got is None:
+            raise UserError(
+                f"{what}: `{path} --model-id` names no model: not a program of "
+                f"`soc-hil export-c --model {model}`"
+            )
         if got != want:
-            raise UserError(f"{what}: it is the estimator {got or '?'}, not {want}")
+            raise UserError(f"{what}: it is the estimator {got}, not {want}")
         out[model] = path.resolve()
     return out
 
@@ -333,7 +338,15 @@ def run(args: argparse.Namespace) -> int:
                         plant = Peer("plant", plant_args, log_dir=logs, quiet=False)
                         try:
                             rc = plant.wait()
-                        finally:  # interrupted: the plant ends its run first
+                        except KeyboardInterrupt:  # the plant ends its run first
+                            plant.stop()
+                            if stats_path.is_file():  # what it sent before it stopped
+                                entry = json.loads(stats_path.read_text())
+                                plant_stats.append(
+                                    {"layout": layout, "dataset": name, **entry, "stopped": True}
+                                )
+                            raise
+                        finally:
                             plant.stop()
                         if rc != 0:
                             raise UserError(
@@ -371,8 +384,9 @@ def run(args: argparse.Namespace) -> int:
     )
     write_summary(out_dir, rows, info)
     if interrupted:
+        finished = sum(not p.get("stopped") for p in plant_stats)
         print(
-            f"soc-hil demo: interrupted with {len(plant_stats)} of {n_runs} runs finished; "
+            f"soc-hil demo: interrupted with {finished} of {n_runs} runs finished; "
             f"what ran is in {out_dir} (soc-hil report {out_dir} for its report)",
             file=sys.stderr,
         )

@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import heapq
+import json
 import logging
 import math
 import random
 import select
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -246,8 +248,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot start the relay: {exc}") from None
     stop = StopFlag().install()
     with relay:
-        log.warning("relay %s:%s -> %s:%s", *relay.address, *relay.target)
+        print(f"relay {relay.address[0]}:{relay.address[1]} -> {relay.target[0]}:"
+              f"{relay.target[1]}", file=sys.stderr, flush=True)  # fmt: skip
         while not stop.wait(1.0):
             pass
-    print(relay.counters.as_dict())
+    print(json.dumps(relay.counters.as_dict()))  # the forward direction's counts
     return 0

@@ -55,6 +55,20 @@ def test_estimate_of_the_next_run_while_the_last_one_is_still_open():
     assert np.isnan(c.current["est_soc"][1])
 
 
+def test_an_end_with_fewer_samples_closes_the_run_as_stopped_at_what_was_sent():
+    c = Collector()
+    _start(c, "r1", 0.0, samples=10)
+    for seq in range(4):
+        _est(c, seq, 1.0)
+    _start(c, "r1", 1.5, samples=4, event="end")  # its plant stopped after 4 of 10
+    [st] = c.take_finished(1.6, stopping=False)  # every estimate of the 4 is in
+    assert st.samples == 4 and st["est_soc"].size == 4 and np.isfinite(st["est_soc"]).all()
+    assert st.aborted == "its plant stopped after 4 of 10 samples"
+    _start(c, "r2", 2.0, samples=10)
+    _start(c, "r2", 3.0, samples=10, event="end")
+    assert c.current.samples == 10 and c.current.aborted is None
+
+
 def test_stale_or_out_of_range_early_samples_are_orphans():
     c = Collector()
     _est(c, 0, 0.0)

@@ -281,6 +281,17 @@ def test_sigterm_to_the_demo_stops_its_peers_and_completes_the_summary(data_dir,
     assert "Traceback" not in err and "interrupted" in err.strip().splitlines()[-1], err
     summary = json.loads((out / "summary.json").read_text())
     assert {"run", "pace", "transport", "models", "datasets", "plant"} <= set(summary)
+    # the run in progress: its plant's count, and its rows scored on what was sent
+    [stopped] = [p for p in summary["plant"] if p.get("stopped")]
+    assert stopped["dataset"] == "test_a" and 0 < stopped["sent"] < 1500, stopped
+    hil = [r for r in summary["runs"] if r["mode"] == "hil" and r["run_id"] == stopped["run_id"]]
+    assert len(hil) == 1 and hil[0]["aborted"] is True, hil
+    assert hil[0]["abort_reason"] == f"its plant stopped after {stopped['sent']} of 1500 samples"
+    assert hil[0]["received"] + hil[0]["lost"] == stopped["sent"], hil
+    from nodes.evaluator.report import write_report
+
+    report = write_report(out).read_text()
+    assert "did not complete**: its plant stopped after" in report and "(stopped)" in report
     alive = [c for c in children if Path(f"/proc/{c}").exists()]
     assert alive == [], alive  # its peers were stopped, none left behind
 

@@ -18,7 +18,7 @@ import pytest
 
 from nodes.cli import main
 from nodes.evaluator.export import recording_table
-from nodes.evaluator.recorder import SERIES, RunRecorder, read_columns, rrd_path
+from nodes.evaluator.recorder import SERIES, RunRecorder, read_columns, read_properties, rrd_path
 from nodes.evaluator.summary import SummaryRow, write_summary
 from nodes.launcher import LocalRig, Peer
 from tests.helpers import wait_until
@@ -132,6 +132,7 @@ def _check_meta(meta: dict, level: str = "cell") -> None:
     assert meta["hil"]["transport"] == "zenoh" and meta["hil"]["model"].startswith("layout2")
     assert meta["sim"]["mape"] == 0.0021
     assert meta["run"] == INFO
+    assert meta["recording_start_utc"].endswith("+00:00")
     assert [c["name"] for c in meta["channels"]] == NAMES
     units = {c["name"]: c["unit"] for c in meta["channels"]}
     assert units == {"time_s": "s", "seq": "", **dict(CHANNELS.values())}
@@ -176,6 +177,9 @@ def test_mf4_reads_back_sample_for_sample_with_units_and_metadata(recording, cap
     assert np.isnan(values["soc_hil"]).sum() == 5 and np.isnan(values["soc_reference"]).sum() == 2
     with asammdf.MDF(mf4) as mdf:
         assert mdf.header.project == "soc-hil" and mdf.header.subject == "layout2 test_a"
+        # the recording's start, not the export's: every export of it says the same
+        start_ns = read_properties(recording)["start_time_ns"]
+        assert abs(mdf.header.start_time.timestamp() - start_ns / 1e9) < 1e-5
         root = ET.fromstring(mdf.header.comment)
         trees = {
             tree.get("name"): {e.get("name"): e.text for e in tree.iter("e")}

@@ -187,6 +187,10 @@ def test_replay_errors_name_the_problem(programs, tmp_path):
                 [str(programs["layout2"]), mode, str(bad)], capture_output=True, text=True
             )
             assert proc.returncode == 2 and needle in proc.stderr, (rows, proc.stderr)
+    gap = "".join(f"{0.1 * k:.1f},1,50,25,0.8\n" for k in range(1, 6)) + "9.0,1,50,25,0.8\n"
+    bad.write_text("time_s,current_A,voltage_V,temperature_C,soc\n" + gap)  # as the Python reader
+    proc = subprocess.run([str(programs["layout2"]), "--replay", str(bad)], capture_output=True)
+    assert proc.returncode == 2 and b"row 6: a gap of 8.5" in proc.stderr, proc.stderr
     for flag, value in (("--runs", "1.5"), ("--runs", "1e30"), ("--udp-port-base", "47100.9"),
                         ("--rig", "a/b")):  # fmt: skip
         proc = subprocess.run([str(programs["layout2"]), flag, value], capture_output=True)
@@ -441,7 +445,7 @@ def test_udp_peer_answers_like_the_python_estimator(c_peer, datasets):
     peer = c_peer("layout2")
     ref = make_estimator("layout2")
     ref.reset(0.8)
-    peer.run(RunControl(0, "start", "run-c", "test_a", ds.n, 0.1, 0.8))
+    peer.run(RunControl(0, "start", "run-c", "test_a", ds.n + 3, 0.1, 0.8))
     time.sleep(0.05)
     dt = sample_dt_s(ds.time_s)
     hostile = _hostile(random.Random(3))
@@ -471,9 +475,21 @@ def test_udp_peer_answers_like_the_python_estimator(c_peer, datasets):
             assert peer.reply() == data
             peer.send(encode(Measurement(k - 1, 0.0, 0.0, 50.0, 25.0)))
             assert peer.reply(timeout_s=0.2) is None
+            # a seq beyond the run is dropped (it would make the rest of the run stale)
+            peer.send(encode(Measurement(ds.n + 3, 0.0, 0.0, 50.0, 25.0)))
+            assert peer.reply(timeout_s=0.2) is None
+    # a time jump is answered with the held estimate, and so is the sample after it (back in
+    # time); the next steps again: as the Python peer does
+    t = float(ds.time_s[-1])
+    socs = []
+    for seq, time_s in ((ds.n, 5e8), (ds.n + 1, t + 0.1), (ds.n + 2, t + 0.2)):
+        peer.send(encode(Measurement(seq, time_s, 10.0, 50.0, 25.0)))
+        socs.append(dec.decode(peer.reply()).soc)
+    assert socs[0] == socs[1] == est.soc != socs[2]
     stats = peer.stop()
-    assert stats["answered"] == ds.n
+    assert stats["answered"] == ds.n + 3
     assert stats["resent"] == 1 and stats["stale"] == 1
+    assert stats["out_of_run"] == 1 and stats["time_jumps"] == 2
     assert stats["malformed"] + stats["oversized"] == len(hostile) > 1000
 
 

@@ -224,7 +224,8 @@ def test_bench_fleet_reports_both_peers_and_the_batched_run(tmp_path):
         assert r[name]["largest_all_answered"] == 8, r[name]
         for row in r[name]["runs"]:
             assert row["answered_fraction"] == 1.0 and row["duplicates"] == 0, row
-            assert row["server_cpu_per_s_per_rig"] > 0 and row["latency_ms"]["p99"] > 0, row
+            # /proc counts CPU in 10 ms ticks: a 1 s run of 4 rigs may read 0 for a light peer
+            assert row["server_cpu_per_s_per_rig"] >= 0 and row["latency_ms"]["p99"] > 0, row
     assert r["batched"]["rigs"] == 16 and r["batched"]["answered_fraction"] == 1.0, r["batched"]
     assert r["batched"]["target"] == {"all_answered": True, "latency_p99_ms": 50.0}
     assert "bench fleet: minimal: 8 rigs: answered 100.000 %" in proc.stderr

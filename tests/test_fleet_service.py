@@ -102,6 +102,29 @@ def test_fleet_resend_stale_unknown_and_idle():
     assert len(fleet._steppers["pack"]) == 0
 
 
+def test_fleet_drops_a_seq_beyond_the_run_and_holds_on_a_time_jump():
+    fleet = FleetEstimator("coulomb")
+    msg = RunControl(0, "start", "r", "fleet", 5, 0.1, 0.5, "pack")
+    fleet.start("x", "x", "x", msg)
+    a0 = fleet.step([Row("x", 0, 0.1, 10.0, 50.0, 25.0)])[0].soc
+    assert fleet.step([Row("x", 5, 0.6, 10.0, 50.0, 25.0)]) == []  # seq 5 of a 5-sample run
+    [held] = fleet.step([Row("x", 1, 9e8, 10.0, 50.0, 25.0)])  # a jump: held
+    [back] = fleet.step([Row("x", 2, 0.3, 10.0, 50.0, 25.0)])  # back in time: held
+    [on] = fleet.step([Row("x", 3, 0.4, 10.0, 50.0, 25.0)])  # a normal step again
+    assert held.soc == back.soc == a0 and on.soc == pytest.approx(a0 - 1.0 / (25 * 3600))
+    assert (fleet.counters.out_of_run, fleet.counters.time_jumps) == (1, 2)
+    gw = fleet.gateway("gw")
+    gw.start_many(_gw_starts([0, 1]), serve=True)
+    first = _gw_tick(gw, fleet, [0, 1], 0)[1]
+    n = 2
+    rows, soc = gw.step(
+        np.array([0, 1]), np.full(n, 1, dtype=np.uint64), np.array([0.1, 9e8]), np.full(n, 5.0),
+        np.full(n, 50.0), np.full(n, 25.0), np.ones(n, dtype=bool), fleet.counters,
+    )  # fmt: skip
+    assert rows.tolist() == [0, 1] and soc[1] == first[1] and soc[0] < first[0]
+    assert fleet.counters.time_jumps == 3
+
+
 def test_ten_thousand_rigs_coming_and_going_stay_bounded():
     clock = [0.0]
     fleet = FleetEstimator("layout2", idle_timeout_s=1.0, clock=lambda: clock[0])

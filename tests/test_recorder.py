@@ -96,12 +96,9 @@ def test_values_read_back_sample_for_sample(tmp_path: Path) -> None:
         np.testing.assert_allclose(
             got[entity][1], _trailing_mean_reference(d[raw], window), rtol=1e-12, atol=0
         )
-    assert read_properties(path) == {
-        "layout": "layout2",
-        "dataset": "test_a",
-        "ma_window": 50,
-        "level": "pack",
-    }
+    props = read_properties(path)
+    assert abs(props.pop("start_time_ns") / 1e9 - time.time()) < 300  # rerun's, as it began
+    assert props == {"layout": "layout2", "dataset": "test_a", "ma_window": 50, "level": "pack"}
 
 
 @pytest.mark.timeout(60)

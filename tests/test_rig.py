@@ -189,7 +189,7 @@ def test_deadline_misses_of_a_slow_estimator_are_counted_exactly(
     assert hil["identical_to_sim"] is True  # slow, not wrong
 
 
-def _start(service, run_id="r1", soc0=0.8, level="pack"):
+def _start(service, run_id="r1", soc0=0.8, level="pack", samples=10**6):
     service.on_run(
         "rig",
         encode(
@@ -198,7 +198,7 @@ def _start(service, run_id="r1", soc0=0.8, level="pack"):
                 event="start",
                 run_id=run_id,
                 dataset="x",
-                samples=10,
+                samples=samples,
                 sample_period_s=0.1,
                 initial_soc=soc0,
                 level=level,
@@ -251,6 +251,53 @@ def test_estimator_service_skips_bad_input_without_touching_state():
         b = decoder.decode(dirty.on_measurement("rig", _meas(k)))
         assert (a.seq, a.soc) == (b.seq, b.soc)
     assert a.soc < 0.8  # discharging
+
+
+def test_a_seq_beyond_the_run_or_a_time_jump_cannot_spoil_the_rest_of_the_run():
+    clean, dirty = EstimatorService("coulomb"), EstimatorService("coulomb")
+    _start(clean, samples=10)
+    _start(dirty, samples=10)
+    d = Decoder(Estimate)
+    jump = encode(Measurement(seq=3, time_s=5e8, current_A=10.0, voltage_V=50.0, temperature_C=25))
+    far = encode(
+        Measurement(seq=2**64 - 1, time_s=0.3, current_A=10, voltage_V=50, temperature_C=25)
+    )
+    for k in range(10):
+        want = d.decode(clean.on_measurement("rig", _meas(k))).soc
+        if k == 2:
+            assert dirty.on_measurement("rig", far) is None  # beyond the run
+            assert dirty.on_measurement("rig", _meas(10)) is None
+        if k == 3:  # 5e8 s later: answered with the held estimate, not stepped
+            held = d.decode(dirty.on_measurement("rig", jump)).soc
+            assert held == d.decode(dirty.rigs["rig"].last_reply).soc
+            continue  # seq 3 is now answered (from its cache)
+        got = d.decode(dirty.on_measurement("rig", _meas(k))).soc
+        if k < 3:
+            assert got == want
+    state = dirty.rigs["rig"]
+    assert (state.out_of_run, state.stale, state.answered) == (2, 0, 10)
+    # the sample after the jump steps back in time (held too); from then on it steps again
+    assert state.time_jumps == 2
+    assert got == pytest.approx(0.8 - 8 * 10.0 * 0.1 / (25.0 * 3600), abs=1e-12)  # 8 steps
+
+
+@pytest.mark.parametrize("model", ["coulomb", "layout2"])
+def test_the_simulation_takes_a_time_jump_as_the_live_estimator_does(model):
+    time_s = [0.1, 0.2, 0.3, 50.0, 50.1, 50.2, 50.15, 50.3]  # a jump, then a step back
+    service = EstimatorService(model)
+    _start(service)
+    d = Decoder(Estimate)
+    live = []
+    for k, t in enumerate(time_s):
+        m = Measurement(seq=k, time_s=t, current_A=10.0 + k, voltage_V=50.0, temperature_C=25)
+        live.append(d.decode(service.on_measurement("rig", encode(m))).soc)
+    n = len(time_s)
+    sim = run_offline(
+        make_estimator(model), 10.0 + np.arange(n), np.full(n, 50.0), np.full(n, 25.0),
+        np.array(time_s), 0.8,
+    )  # fmt: skip
+    assert np.array_equal(np.array(live), sim)
+    assert service.rigs["rig"].time_jumps == 2 and live[3] == live[2] and live[6] == live[5]
 
 
 def test_estimator_service_answers_a_repeat_from_cache_and_drops_stale():

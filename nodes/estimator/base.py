@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from nodes.dataset import sample_dt_s
+from nodes.dataset import MAX_STEP_FACTOR, sample_dt_s
 
 __all__ = ["Estimator", "run_offline", "check_initial_soc"]
 
@@ -64,6 +64,18 @@ def inputs_ok(current_A: float, voltage_V: float, temperature_C: float, dt_s: fl
     )
 
 
+def measured_step_s(time_s: float, last_time_s: float | None, period_s: float) -> float:
+    """The step [s] from the previous measurement (``last_time_s``; None: this is the run's
+    first, which steps one ``period_s``) to one at ``time_s``. NaN when the time does not
+    advance or jumps by more than ``MAX_STEP_FACTOR`` periods (a gap, which a file may not have
+    either: nobody knows what the cell did in between): every estimator then holds its
+    estimate, its state untouched, and the next step counts from ``time_s``."""
+    if last_time_s is None:
+        return period_s
+    dt = time_s - last_time_s
+    return dt if 0.0 < dt <= MAX_STEP_FACTOR * period_s else math.nan
+
+
 def run_offline(
     est: Estimator, current_A, voltage_V, temperature_C, time_s, initial_soc
 ) -> np.ndarray:
@@ -72,12 +84,15 @@ def run_offline(
     Calls ``reset(initial_soc)`` and then ``step`` sample by sample, so the result is bit-for-bit
     what a live (HIL) run of the same estimator produces on the same measurements. ``dt_s``
     follows ``nodes.dataset.sample_dt_s``: the difference of ``time_s``, for the first sample
-    the median period.
+    the median period; a step that is not positive or longer than :data:`MAX_STEP_FACTOR`
+    median periods is not taken, as a live peer does (:func:`measured_step_s`).
     """
     i = np.asarray(current_A, dtype=np.float64).reshape(-1)
     v = np.asarray(voltage_V, dtype=np.float64).reshape(-1)
     temp = np.asarray(temperature_C, dtype=np.float64).reshape(-1)
     dt = sample_dt_s(time_s)
+    jump = ~((dt[1:] > 0.0) & (dt[1:] <= MAX_STEP_FACTOR * dt[0]))
+    dt[1:][jump] = math.nan
     n = dt.size
     for name, arr in (("current_A", i), ("voltage_V", v), ("temperature_C", temp)):
         if arr.size != n:

@@ -15,7 +15,7 @@ The program:
   DIR/soc_hil_estimator --udp-port-base 47100              the estimator peer over raw UDP
   DIR/soc_hil_estimator --bench                            step cost and memory (JSON)
 
-The numbers follow the Python runtime operation by operation (within 1e-9 over test A and B;
+The numbers follow the Python runtime operation by operation (within 3.1e-15 over test A and B;
 docs/estimators.md, "Generated C"). --model takes a NARX artifact (shipped name or path) or
 coulomb (with --level and --capacity-Ah); the EKF has no C generator.
 
@@ -135,7 +135,8 @@ def build(out_dir: Path, cc: str, fast_tanh: bool = False) -> Path:
     cmd = [cc, *flags, "-o", name, *SOURCES, "-lm"]
     proc = subprocess.run(cmd, cwd=out_dir, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
-        raise UserError(f"building {out_dir / name} failed ({' '.join(cmd)}):\n{proc.stderr}")
+        why = proc.stderr.strip() or f"exit status {proc.returncode}, no message"
+        raise UserError(f"building {out_dir / name} failed ({' '.join(cmd)}): {why}")
     if proc.stderr.strip():
         log.warning("compiler warnings:\n%s", proc.stderr)
     return out_dir / name
@@ -238,15 +239,15 @@ def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"bad --out {str(out_dir)!r}: not a folder")
+    cc = None if args.no_build else find_cc(args.cc)
+    if cc is None and not args.no_build:  # before anything is written
+        raise UserError(
+            f"no C compiler {args.cc or os.environ.get('CC') or 'cc'!r} found: install one, "
+            "pass --cc, or --no-build to write the sources only"
+        )
     write_sources(est, out_dir)
     result: dict = {"model": est.model_id, "level": est.level, "out": str(out_dir)}
-    if not args.no_build:
-        cc = find_cc(args.cc)
-        if cc is None:
-            raise UserError(
-                f"no C compiler {args.cc or os.environ.get('CC') or 'cc'!r} found: install one, "
-                "pass --cc, or --no-build to write the sources only"
-            )
+    if cc is not None:
         program = build(out_dir, cc)
         result["program"] = str(program)
         data = None

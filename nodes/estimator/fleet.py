@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from codec.messages import SOC_ESTIMATE_RANGE, RunControl
-from nodes.estimator.base import check_initial_soc
+from nodes.dataset import MAX_STEP_FACTOR
+from nodes.estimator.base import check_initial_soc, measured_step_s
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,7 @@ class FleetRig:
     sample_period_s: float
     initial_soc: float
     slot: int | None = None  #: in the stepper of its level; None = served elsewhere (or refused)
+    samples: int | None = None  #: the run's announced samples (None: taken over, not heard yet)
     last_seq: int | None = None
     last_time_s: float | None = None
     last_soc: float | None = None
@@ -61,6 +63,9 @@ class FleetCounters:
     answered: int = 0
     resent: int = 0  #: answered again from the cache (the same seq as the last)
     stale: int = 0  #: older than the rig's last sample: dropped
+    out_of_run: int = 0  #: seq not below the run's announced samples: dropped
+    #: time_s not after the rig's last, or over MAX_STEP_FACTOR periods later: estimate held
+    time_jumps: int = 0
     before_start: int = 0  #: no run known for the rig: dropped
     invalid_rows: int = 0  #: batch rows with a value out of the per-rig rules or a repeated slot
     not_served: int = 0  #: the rig is served by another shard: left to it
@@ -172,6 +177,7 @@ class FleetEstimator:
         rig = self.rigs.get(key)
         if rig is not None and rig.run_id == msg.run_id:
             rig.last_seen_s = now
+            rig.samples = msg.samples  # known now if the rig was taken over
             return
         if rig is not None:
             self._free_slot(rig)
@@ -184,6 +190,7 @@ class FleetEstimator:
             sample_period_s=msg.sample_period_s,
             initial_soc=soc0,
             last_seen_s=now,
+            samples=msg.samples,
         )
         self.counters.runs_started += 1
         if self._owns(route) and not self._serve(rig, soc0):
@@ -263,6 +270,9 @@ class FleetEstimator:
                     if row.seq < rig.last_seq:
                         c.stale += 1
                         continue
+                if rig.samples is not None and row.seq >= rig.samples:
+                    c.out_of_run += 1
+                    continue
                 by_level.setdefault(rig.level, []).append((row, rig))
             for level, items in by_level.items():
                 n = len(items)
@@ -275,12 +285,11 @@ class FleetEstimator:
                         row.current_A,
                         row.voltage_V,
                         row.temperature_C,
-                        rig.sample_period_s
-                        if rig.last_time_s is None
-                        else row.time_s - rig.last_time_s,
+                        measured_step_s(row.time_s, rig.last_time_s, rig.sample_period_s),
                     )
                     for row, rig in items
                 ]
+                c.time_jumps += sum(x[3] != x[3] for x in inputs)
                 if n <= ROW_STEP_MAX:  # numpy's cost per call outweighs a few rows' work
                     socs = [
                         stepper.step_row(rig.slot, *x)
@@ -647,6 +656,9 @@ class GatewayRuns:
                 continue
             g = s[rows]
             dt = np.where(self.has_last[g], time_s[rows] - self.last_time_s[g], self.period_s[g])
+            jump = ~((dt > 0.0) & (dt <= MAX_STEP_FACTOR * self.period_s[g]))
+            dt[jump] = np.nan  # held, as measured_step_s says
+            counters.time_jumps += int(jump.sum())
             out = self._stepper_of(level).step(
                 self.step_slot[g], current_A[rows], voltage_V[rows], temperature_C[rows], dt
             )

@@ -53,7 +53,7 @@ from codec.messages import (
 from nodes.argtypes import fraction, int_at_least, positive_float
 from nodes.errors import UserError
 from nodes.estimator import Estimator, make_estimator
-from nodes.estimator.base import check_initial_soc, start_soc
+from nodes.estimator.base import check_initial_soc, measured_step_s, start_soc
 from nodes.estimator.fleet import DEFAULT_IDLE_TIMEOUT_S
 from nodes.runtime import (
     PLANT_GONE_GRACE_S,
@@ -75,6 +75,7 @@ class RigState:
     estimator: Estimator
     run_id: str | None = None
     sample_period_s: float = 0.1
+    samples: int = 0  #: the run's announced samples (seq is below it)
     last_seq: int | None = None
     last_time_s: float | None = None
     last_reply: bytes | None = None
@@ -83,6 +84,11 @@ class RigState:
     run_answered_from: int = 0  # `answered` when the current run started
     resent: int = 0
     stale: int = 0
+    #: seq not below the run's announced samples: dropped (it would make the run's own stale)
+    out_of_run: int = 0
+    #: time_s not after the last measurement's, or more than MAX_STEP_FACTOR periods after it:
+    #: answered with the held estimate, not stepped
+    time_jumps: int = 0
     before_start: int = 0
     clipped: int = 0
     refused: int = 0
@@ -285,6 +291,7 @@ class EstimatorService:
                 est.reset(check_initial_soc(soc0))  # before any change: a failure leaves all
                 state.estimator = est
                 state.run_id, state.sample_period_s = msg.run_id, msg.sample_period_s
+                state.samples = msg.samples
                 state.last_seq = state.last_time_s = state.last_reply = None
                 state.last_payload = None
                 state.stored_time_s = None
@@ -389,9 +396,12 @@ class EstimatorService:
                 if seq < state.last_seq:
                     state.stale += 1
                     return None
-            dt_s = (
-                state.sample_period_s if state.last_time_s is None else time_s - state.last_time_s
-            )
+            if seq >= state.samples:
+                state.out_of_run += 1
+                return None
+            dt_s = measured_step_s(time_s, state.last_time_s, state.sample_period_s)
+            if dt_s != dt_s:
+                state.time_jumps += 1
             t0 = time.perf_counter_ns()
             soc = state.estimator.step(current_A, voltage_V, temperature_C, dt_s)
             compute_us = (time.perf_counter_ns() - t0) / 1000.0
@@ -658,6 +668,8 @@ def _serve_one(args: argparse.Namespace, service: EstimatorService, stop: StopFl
                 "answered": s.answered,
                 "resent": s.resent,
                 "stale": s.stale,
+                "out_of_run": s.out_of_run,
+                "time_jumps": s.time_jumps,
                 "before_start": s.before_start,
                 "clipped": s.clipped,
                 "refused_runs": s.refused,

@@ -27,6 +27,7 @@ import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -185,6 +186,7 @@ def run_metadata(
             "dataset": dataset,
             "level": level,
             "ma_window": props.get("ma_window"),
+            "recording_start_utc": _utc(props.get("start_time_ns")),
             "samples": len(table),
             "sim": modes.get("sim"),
             "hil": modes.get("hil"),
@@ -195,6 +197,14 @@ def run_metadata(
             ],
         }
     )
+
+
+def _utc(ns: Any) -> str | None:
+    """ISO 8601 UTC time of ``ns`` nanoseconds since the Unix epoch (None: unknown)."""
+    if not isinstance(ns, int):
+        return None
+    t = datetime.fromtimestamp(ns // 1_000_000_000, tz=UTC)
+    return t.replace(microsecond=ns % 1_000_000_000 // 1000).isoformat()
 
 
 def _atomic(path: Path, write: Callable[[Path], Path | None]) -> Path:
@@ -277,6 +287,8 @@ def write_mf4(table: Table, meta: dict, path: Path) -> Path:
             mdf.header.comment = _header_comment(meta)
             mdf.header.project = "soc-hil"
             mdf.header.subject = title
+            if meta.get("recording_start_utc"):  # else asammdf's default: now
+                mdf.header.start_time = datetime.fromisoformat(meta["recording_start_utc"])
             mdf.append(signals, acq_name=title, comment=f"soc-hil recording {meta['source']}")
             mdf.groups[-1].channels[0].comment = table.channels[0].comment
             mdf.attach(

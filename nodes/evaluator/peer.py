@@ -201,6 +201,13 @@ class Collector:
                         self.orphans += 1
             elif cur is not None and cur.run_id == msg.run_id and cur.ended_s is None:
                 cur.ended_s = now_s
+                # its plant was stopped: the run is what it sent (0: a client that fills in
+                # nothing on an end, the run as announced)
+                if 0 < msg.samples < cur.samples:
+                    cur.aborted = f"its plant stopped after {msg.samples} of {cur.samples} samples"
+                    log.warning("run %s aborted: %s", cur.run_id, cur.aborted)
+                    cur.samples = msg.samples
+                    cur.arrays = {k: a[: msg.samples] for k, a in cur.arrays.items()}
 
     def plant_alive(self, alive: bool, now_s: float) -> None:
         """The plant's liveliness token came (True) or went (False)."""

@@ -964,13 +964,19 @@ def verify_rrd(path: Path, *, timeout_s: float = 60.0) -> tuple[bool, str]:
 
 def read_properties(path: Path) -> dict[str, object]:
     """The ``layout``, ``dataset``, ``ma_window``, ``level`` and ``run_id`` stored in a
-    recording (empty if absent; ``run_id`` only in recordings of the evaluator)."""
+    recording (empty if absent; ``run_id`` only in recordings of the evaluator), and
+    ``start_time_ns``: when the recording began [ns since the Unix epoch], rerun's own."""
     props: dict[str, object] = {}
     for chunk in _chunks(path):
         if not chunk.entity_path.startswith("/__properties"):
             continue
         batch = chunk.to_record_batch()
         for name in batch.schema.names:
+            if name == "RecordingInfo:start_time":
+                col = batch.column(name).flatten().to_pylist()
+                if col:
+                    props["start_time_ns"] = int(col[-1])
+                continue
             key = name.rsplit(":", 1)[-1]
             if key in ("layout", "dataset", "ma_window", "level", "run_id"):
                 col = batch.column(name).flatten().to_pylist()

@@ -68,7 +68,7 @@ def fmt_mspe(value: Any) -> str:
 
 def fmt_int(value: Any) -> str:
     x = as_float(value)
-    return "n/a" if x is None else f"{int(x):,}"
+    return "n/a" if x is None else f"{round(x):,}"
 
 
 def fmt_ms(value: Any) -> str:
@@ -240,6 +240,14 @@ def render(rep: ReportInput) -> str:
             "recordings (listed at the end).",
             "",
         ]
+    for (layout, dataset), modes in sorted(rep.grouped.items()):
+        hil = modes.get("hil")
+        if hil is not None and hil.aborted:
+            lines += [
+                f"**{_label_layout(layout)} on {_label_dataset(dataset)} did not complete**: "
+                f"{hil.abort_reason or 'aborted'}; its figures are of the samples it has.",
+                "",
+            ]
     for section in (
         _run_section,
         _table5_section,
@@ -451,7 +459,8 @@ def _plant_section(rep: ReportInput) -> list[str]:
         rows.append(
             [
                 _label_layout(norm_layout(p.get("layout", "?"))),
-                _label_dataset(norm_dataset(p.get("dataset", "?"))),
+                _label_dataset(norm_dataset(p.get("dataset", "?")))
+                + (" (stopped)" if p.get("stopped") else ""),
                 str(p.get("pace", "n/a")),
                 fmt_int(p.get("sent")),
                 fmt_int(p.get("resent")),

@@ -78,7 +78,7 @@ class SummaryRow:
     max_abs_diff_to_sim: float | None = None
     #: "pack" or "cell": what the run's data is of (the run message's level)
     level: str = "pack"
-    #: the run was closed without its end message: its plant is gone (``abort_reason`` says how)
+    #: the run did not complete: its plant went, or was stopped (``abort_reason`` says how)
     aborted: bool = False
     abort_reason: str | None = None
     #: filled in by the report from a recording, never written to summary.json

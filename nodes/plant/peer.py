@@ -387,13 +387,13 @@ def publish_run(
         if not waited(lambda t, r=role: transport.wait_for_alive(r, t)):
             raise UserError(f"no {role} alive on rig {transport.rig!r} within {wait_s:g} s")
 
-    def control(event: str, seq: int) -> None:
+    def control(event: str, seq: int, samples: int = run.n) -> None:
         msg = RunControl(
             seq=seq,
             event=event,
             run_id=run_id,
             dataset=wire_name(run.name),
-            samples=run.n,
+            samples=samples,
             sample_period_s=run.sample_period_s,
             initial_soc=soc0,
             level=run.level,
@@ -430,7 +430,7 @@ def publish_run(
         # let the last answer arrive before announcing the end
         sender.wait_last(max(lockstep_timeout_s, 4 * run.sample_period_s))
         announcer.stop()  # before the end: a start after it would open the run again
-        control("end", 1)
+        control("end", 1, samples=sender.sent)  # fewer than announced: stopped early
     stats = sender.stats
     stats.answered = int(np.isfinite(sender.arrival_s).sum())
     result = stats.as_dict((sender.arrival_s - sender.sent_s) * 1e6)
@@ -515,7 +515,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=30.0,
         metavar="S",
-        help="how long to wait for the estimator and evaluator to subscribe",
+        help="how long to wait for the estimator and evaluator to subscribe (default 30)",
     )
     parser.add_argument(
         "--stats-json",

@@ -37,6 +37,9 @@
 
 #define MAX_ADDRS 8
 #define RCVBUF_BYTES (4 * 1024 * 1024)
+/* a step over this many sample periods is a gap (file) or a time jump (wire): as
+ * nodes.dataset.MAX_STEP_FACTOR */
+#define MAX_STEP_FACTOR 10.0
 
 static const char *PROG = "soc_hil_estimator";
 
@@ -208,6 +211,13 @@ static series read_csv(const char *path)
         qsort(d, m, sizeof *d, cmp_double);
         s.dt_s[0] = (m % 2) ? d[m / 2] : (d[m / 2 - 1] + d[m / 2]) / 2.0;
         free(d);
+        for (size_t i = 1; i < s.n; i++)
+            if (s.dt_s[i] > MAX_STEP_FACTOR * s.dt_s[0]) { /* as the Python reader */
+                fprintf(stderr, "%s: error: %s row %zu: a gap of %.17g s after %.17g s, over "
+                        "%g median steps (%.17g s): split the file there\n", PROG, path, i + 1,
+                        s.dt_s[i], s.time_s[i - 1], MAX_STEP_FACTOR, s.dt_s[0]);
+                exit(2);
+            }
     }
     return s;
 }
@@ -415,8 +425,8 @@ static int bound_socket(const struct sockaddr_in *local, const char *stream)
 }
 
 typedef struct {
-    unsigned long answered, resent, stale, before_start, clipped, refused_runs, malformed,
-        strangers, oversized, probes, errors, runs_ended;
+    unsigned long answered, resent, stale, out_of_run, time_jumps, before_start, clipped,
+        refused_runs, malformed, strangers, oversized, probes, errors, runs_ended;
 } counters;
 
 /* at most one message a second per kind; the ones left out are counted in the next */
@@ -440,6 +450,8 @@ typedef struct {
     char run_id[WIRE_MAX_STR + 1];
     char refused_run_id[WIRE_MAX_STR + 1];
     double sample_period_s;
+    uint64_t samples;                 /* the run's announced samples: seq is below it */
+    unsigned long answered_at_start;  /* counters.answered when the run started */
     int have_last;
     uint64_t last_seq;
     double last_time_s;
@@ -478,6 +490,8 @@ static void on_run(rig_state *r, const wire_run *m, double soc0_override, counte
         r->active = 1;
         strcpy(r->run_id, m->run_id);
         r->sample_period_s = m->sample_period_s;
+        r->samples = m->samples;
+        r->answered_at_start = c->answered;
         r->have_last = 0;
         r->last_reply_len = 0;
         fprintf(stderr, "%s: run %s started (%s, initial SOC %.4f)\n", PROG, m->run_id,
@@ -485,7 +499,8 @@ static void on_run(rig_state *r, const wire_run *m, double soc0_override, counte
     } else if (r->active && !strcmp(m->run_id, r->run_id)) {
         r->active = 0;
         c->runs_ended++;
-        fprintf(stderr, "%s: run %s ended after %lu estimates\n", PROG, m->run_id, c->answered);
+        fprintf(stderr, "%s: run %s ended after %lu estimates\n", PROG, m->run_id,
+                c->answered - r->answered_at_start);
     }
 }
 
@@ -499,7 +514,12 @@ static size_t on_measurement(rig_state *r, const wire_measurement *m, counters *
         if (m->seq == r->last_seq) { c->resent++; return r->last_reply_len; }
         if (m->seq < r->last_seq) { c->stale++; return 0; }
     }
+    if (m->seq >= r->samples) { c->out_of_run++; return 0; }
     dt_s = r->have_last ? m->time_s - r->last_time_s : r->sample_period_s;
+    if (!(dt_s > 0.0 && dt_s <= MAX_STEP_FACTOR * r->sample_period_s)) {
+        c->time_jumps++; /* the estimate held, as nodes.estimator.base.measured_step_s */
+        dt_s = NAN;
+    }
     t0 = now_s();
     soc = soc_est_step(&r->est, m->current_A, m->voltage_V, m->temperature_C, dt_s);
     compute_us = (now_s() - t0) * 1e6;
@@ -637,10 +657,11 @@ static int serve(int base, addr_list *listen, addr_list *peers, double soc0, lon
     }
     fprintf(stderr,
             "%s: estimator done: {\"answered\": %lu, \"resent\": %lu, \"stale\": %lu, "
+            "\"out_of_run\": %lu, \"time_jumps\": %lu, "
             "\"before_start\": %lu, \"clipped\": %lu, \"refused_runs\": %lu, \"malformed\": %lu, "
             "\"strangers\": %lu, \"oversized\": %lu, \"probes\": %lu, \"errors\": %lu}\n",
-            PROG, c.answered, c.resent, c.stale, c.before_start, c.clipped, c.refused_runs,
-            c.malformed, c.strangers, c.oversized, c.probes, c.errors);
+            PROG, c.answered, c.resent, c.stale, c.out_of_run, c.time_jumps, c.before_start,
+            c.clipped, c.refused_runs, c.malformed, c.strangers, c.oversized, c.probes, c.errors);
     for (int k = 0; k < N_STREAMS; k++) close(fd[k]);
     return 0;
 }
