@@ -145,4 +145,5 @@ def warn_coverage(est, ds) -> None:
     for line in input_coverage(
         model, ds.current_A, ds.voltage_V, ds.temperature_C, sample_dt_s(ds.time_s)
     ):
-        log.warning("%s on %s: %s: its estimates there extrapolate", est.model_id, ds.name, line)
+        why = "" if line.startswith("sample period") else ": its estimates there extrapolate"
+        log.warning("%s on %s: %s%s", est.model_id, ds.name, line, why)

@@ -31,9 +31,14 @@ Every file is checked the same way (a dataset CSV too; its time is kept as writt
   e.g. 1.0026): values within :data:`SOC_SLACK` of 0..1 are clipped into it, values further out
   are an error naming the row; a generic file without a ``soc`` column has a NaN reference and
   :func:`require_reference` refuses the file for anything that scores against it;
-* time steps are kept as read (measured: 0.5–1.1 s, irregular; a generic file's time counts from
-  its first row); a step that is not positive, or a gap longer than :data:`MAX_STEP_FACTOR`
-  nominal periods, is an error naming the row;
+* time steps are kept as read (measured: 0.5–1.1 s, irregular; a measured file's time counts
+  from its first row); a step that is not positive, or a gap longer than
+  :data:`MAX_STEP_FACTOR` nominal periods, is an error naming the row;
+* current, voltage and temperature must lie in :data:`PHYSICAL_RANGES` (the wire's ranges; a
+  temperature of -999 is a logger's placeholder, not a reading);
+* a reference SOC that moves against the charge the current says flowed (it rises while the
+  current discharges) is an error: the current's sign is the other way round (for a generic
+  file, ``--current-sign`` says so);
 * a non-finite value is an error naming the column and the row (a dataset CSV's other columns,
   such as ``speed_mps``, are kept as read);
 * errors show the values in the file's own unit.
@@ -99,6 +104,16 @@ GENERIC_UNITS = {
 GENERIC_REQUIRED = ("time", "current", "voltage", "temperature")
 #: ``current_sign`` values: which sign the file gives a discharge
 CURRENT_SIGNS = ("discharge-positive", "discharge-negative")
+#: what a measurement may be [SI units], the wire's ranges (docs/protocol.md): a file outside
+#: them could not be sent, and a temperature below absolute zero is a logger's placeholder
+PHYSICAL_RANGES = {
+    "current": (-10_000.0, 10_000.0, "A"),
+    "voltage": (0.0, 1000.0, "V"),
+    "temperature": (-273.15, 1000.0, "°C"),
+}
+#: a reference SOC that moves by more than this, against the charge the current says flowed,
+#: means the current's sign is the other way round
+SIGN_CHECK_MIN_SOC_SPAN = 0.05
 #: highest voltage of a one-cell file [V] (a Li-ion cell stays below; the 48 V pack far above)
 CELL_VOLTAGE_MAX_V = 5.0
 #: the 48 V pack: cells in series, capacity [Ah]
@@ -192,6 +207,13 @@ def load_csv(path, current_sign: str | None = None) -> Dataset:
             f"current sign must be one of {', '.join(CURRENT_SIGNS)}, got {current_sign!r}"
         )
     header, body = _read_text(path)
+    lg = [c for c in LG_HG2_COLUMNS if c in header]
+    if lg == list(LG_HG2_COLUMNS[:-1]):
+        raise ValueError(
+            f"{path}: an LG HG2 file without its reference column {LG_HG2_COLUMNS[-1]!r} (a "
+            "characterisation test?): soc-hil reads the drive cycles, whose SOC [-] it scores "
+            "against"
+        )
     if all(c in header for c in LG_HG2_COLUMNS):
         fixed = "a measured LG HG2 file"
         generic = None
@@ -224,7 +246,11 @@ def load_csv(path, current_sign: str | None = None) -> Dataset:
     data = _numbers(path, header, body, list(range(len(header))))
     cols = {h: np.ascontiguousarray(data[:, k]) for k, h in enumerate(header)}
     _check(path, {c: (c, cols[c]) for c in REQUIRED_COLUMNS}, "time_s", "soc", "s", 1.0)
+    names = {"current": "current_A", "voltage": "voltage_V", "temperature": "temperature_C"}
+    _check_physical(path, names, cols["current_A"], cols["voltage_V"], cols["temperature_C"])
+    _check_physical(path, {"current": "current_true_A"}, cols["current_true_A"])
     cols["soc"] = np.clip(cols["soc"], 0.0, 1.0)
+    _check_sign(path, cols["time_s"], cols["current_true_A"], cols["soc"], None)
     extra = {h: v for h, v in cols.items() if h not in REQUIRED_COLUMNS}
     return Dataset(path.stem, *(cols[c] for c in REQUIRED_COLUMNS), extra=extra)
 
@@ -388,6 +414,10 @@ def _load_generic(
     soc = np.clip(series["soc"], 0.0, 1.0) if "soc" in series else np.full(t.size, np.nan)
     level = "cell" if np.max(series["voltage"]) <= CELL_VOLTAGE_MAX_V else "pack"
     v, temp = series["voltage"], series["temperature"]
+    names = {q: cols[q][2] for q in ("current", "voltage", "temperature")}
+    _check_physical(path, names, current, v, temp)
+    if "soc" in series:
+        _check_sign(path, t, current, soc, "--current-sign " + _other_sign(current_sign))
     return Dataset(path.stem, t, current, current.copy(), v, temp, soc, level=level)
 
 
@@ -442,6 +472,48 @@ def _check(
             )
 
 
+def _check_physical(path: Path, names: dict[str, str], current, voltage=None, temperature=None):
+    """``ValueError`` naming the file, column and row of the first value outside
+    :data:`PHYSICAL_RANGES` (values in SI units; ``names``: quantity -> header text)."""
+    for q, x in (("current", current), ("voltage", voltage), ("temperature", temperature)):
+        if x is None:
+            continue
+        lo, hi, unit = PHYSICAL_RANGES[q]
+        out = np.flatnonzero((x < lo) | (x > hi))
+        if out.size:
+            k = int(out[0])
+            why = (
+                "below absolute zero (a placeholder for a missing value?)"
+                if q == "temperature" and x[k] < lo
+                else f"outside {lo:g}..{hi:g} {unit}"
+            )
+            raise ValueError(
+                f"{path}: {names[q]} at data row {k + 1} is {_num(x[k])} {unit}: {why}"
+            )
+
+
+def _other_sign(sign: str) -> str:
+    return CURRENT_SIGNS[1 - CURRENT_SIGNS.index(sign)]
+
+
+def _check_sign(path: Path, time_s, current_A, soc, fix: str | None) -> None:
+    """``ValueError`` when the reference SOC moves against the charge the current says flowed
+    (it rises with the discharged charge): the current's sign is the other way round. Only a
+    reference that moves by more than :data:`SIGN_CHECK_MIN_SOC_SPAN` is judged. ``fix``: the
+    flag that flips the sign, if the format has one."""
+    fall = soc[0] - soc
+    if not np.ptp(fall) > SIGN_CHECK_MIN_SOC_SPAN:
+        return
+    charge = np.concatenate([[0.0], np.cumsum(current_A[1:] * np.diff(time_s))])
+    agree = float(charge @ fall) / (float(np.linalg.norm(charge) * np.linalg.norm(fall)) or 1.0)
+    if agree < -0.5:
+        how = f"pass {fix}" if fix else "its format fixes the sign: the file is inconsistent"
+        raise ValueError(
+            f"{path}: the reference SOC rises as the current discharges (and falls as it "
+            f"charges): the current's sign is the other way round ({how})"
+        )
+
+
 def _load_lg_hg2(path: Path, header: list[str], body: str) -> Dataset:
     """A measured LG 18650HG2 drive-cycle file as a cell-level :class:`Dataset`."""
     data = _numbers(path, header, body, [header.index(c) for c in LG_HG2_COLUMNS])
@@ -452,8 +524,13 @@ def _load_lg_hg2(path: Path, header: list[str], body: str) -> Dataset:
     }
     _check(path, raw, "time", "soc", "s", 1.0)
     t, v, i, temp, soc = (raw[q][1] for q in keys)
+    t = t - t[0]  # time since the first row, as for a generic file (a cut file starts late)
     current = -i  # the files count discharge as negative
+    names = {"current": raw["current"][0], "voltage": raw["voltage"][0]}
+    names["temperature"] = raw["temperature"][0]
+    _check_physical(path, names, current, v, temp)
     soc = np.clip(soc, 0.0, 1.0)
+    _check_sign(path, t, current, soc, None)
     return Dataset(path.stem, t, current, current.copy(), v, temp, soc, level="cell")
 
 

@@ -349,10 +349,9 @@ def run(args: argparse.Namespace) -> int:
                         finally:
                             plant.stop()
                         if rc != 0:
-                            raise UserError(
-                                f"plant failed ({rc}) on {layout}/{name}; see "
-                                f"{plant.log_path}:\n{plant.tail()}"
-                            )
+                            tail = plant.tail()  # the plant's own error went to the terminal
+                            where = f"; see {plant.log_path}:\n{tail}" if tail else " (above)"
+                            raise UserError(f"plant failed ({rc}) on {layout}/{name}{where}")
                         plant_stats.append(
                             {
                                 "layout": layout,

@@ -155,6 +155,21 @@ def test_a_dataset_csv_extra_column_may_be_nan(tmp_path):
         (GEN_HEADER, lambda r: _set(r, 5, 2, "nan"), r"non-finite voltage \[V\] in data row 6"),
         (
             GEN_HEADER,
+            lambda r: _set(r, 0, 3, "-999"),
+            r"temperature \[degC\] at data row 1 is -999 °C: below absolute zero",
+        ),
+        (
+            GEN_HEADER.replace("[degC]", "[K]"),
+            lambda r: _set([[*x[:3], "298.15", x[4]] for x in r], 2, 3, "-1"),
+            r"temperature \[K\] at data row 3 is -274\.15 °C: below absolute zero",
+        ),
+        (
+            GEN_HEADER,
+            lambda r: _set(r, 2, 2, "-0.5"),
+            r"voltage \[V\] at data row 3 is -0\.5 V: outside 0\.\.1000 V$",
+        ),
+        (
+            GEN_HEADER,
             lambda r: [*r[:6], r[6][:3], *r[7:]],
             r"data row 7 has 3 field\(s\), the header has 5: '6\.0,1\.5,4\.1'$",
         ),
@@ -250,3 +265,37 @@ def test_the_cli_prints_a_reader_error_as_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.endswith("time does not increase at data row 11 (1 s -> 1 s)")
     assert "\n" not in err and "Traceback" not in err
+
+
+def test_a_current_of_the_wrong_sign_is_told_by_the_reference(tmp_path):
+    rows = [[f"{k:.1f}", "-1.5", "4.1", "25.0", f"{0.9 - k * 0.004:.6f}"] for k in range(30)]
+    path = _write(tmp_path, GEN_HEADER, rows)  # soc falls 0.12 while the current "charges"
+    msg = _load_error(path)
+    assert "the current's sign is the other way round" in msg
+    assert "--current-sign discharge-negative" in msg
+    ds = load_csv(path, current_sign="discharge-negative")
+    assert ds.current_A[0] == 1.5
+    flat = [[*r[:4], "0.9"] for r in rows]  # a reference that does not move is not judged
+    assert load_csv(_write(tmp_path, GEN_HEADER, flat, "flat.csv")).current_A[0] == -1.5
+
+
+def test_lg_files_count_time_from_their_first_row_and_want_their_soc(tmp_path):
+    excerpt = Path(__file__).parent / "data" / "lg_hg2_551_US06_excerpt.csv"
+    lines = excerpt.read_text().splitlines()
+    head = lines[0].split(",")
+    k = head.index("Time [s]")
+    shifted = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        cells[k] = repr(float(cells[k]) + 1.5e9)  # a logger's epoch time
+        shifted.append(",".join(cells))
+    p = tmp_path / "late.csv"
+    p.write_text("\n".join(shifted) + "\n")
+    a, b = load_csv(excerpt), load_csv(p)
+    assert b.time_s[0] == 0.0 and np.allclose(b.time_s, a.time_s - a.time_s[0], atol=1e-6)
+    nosoc = tmp_path / "nosoc.csv"
+    j = head.index("SOC [-]")
+    nosoc.write_text(
+        "\n".join(",".join(c for i, c in enumerate(ln.split(",")) if i != j) for ln in lines)
+    )
+    assert "an LG HG2 file without its reference column 'SOC [-]'" in _load_error(nosoc)

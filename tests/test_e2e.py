@@ -316,3 +316,29 @@ def test_a_plant_waiting_for_its_peers_stops_on_sigterm(tmp_path):
     assert time.monotonic() - t0 < 5.0
     assert plant.returncode == 130, err
     assert "stopped before the run started" in err and "nobody subscribed" not in err, err
+
+
+@pytest.mark.timeout(90)
+def test_a_lockstep_plant_stops_when_the_estimator_refuses_its_run(tmp_path):
+    """A cell model refuses a pack run: the plant does not try every sample for ~17 s."""
+    from nodes.transport import free_udp_port_base
+
+    excerpt = Path(__file__).parent / "data" / "lg_hg2_551_US06_excerpt.csv"
+    udp = ["--transport", "udp", "--udp-port-base", str(free_udp_port_base())]
+    estimator = Peer(
+        "estimator", ["--model", "lg_hg2_layout2", "--no-state", *udp], log_dir=tmp_path
+    )
+    try:
+        estimator.wait_ready()
+        t0 = time.monotonic()
+        plant = subprocess.run(
+            [*CLI, "plant", "--data", str(excerpt), "--scale-to", "pack", "--pace", "lockstep",
+             "--without-evaluator", "--retries", "2", "--no-progress", *udp],
+            capture_output=True, text=True, timeout=60, cwd=tmp_path,
+        )  # fmt: skip
+    finally:
+        estimator.stop()
+    assert plant.returncode == 2, plant.stderr
+    assert "no estimate for any of the run's first 2 samples" in plant.stderr
+    assert "refuses the run" in plant.stderr and "Traceback" not in plant.stderr
+    assert time.monotonic() - t0 < 30

@@ -189,3 +189,7 @@ def test_input_coverage_names_what_lies_outside_the_training_ranges():
     assert not any(
         x.startswith("voltage_V:") for x in input_coverage(model, current, edge, temp, dt)
     )
+    # the delays and 500-sample means count samples: a record at another rate is named
+    [line] = input_coverage(model, current, inside, temp, np.full(n, 1.0))
+    assert line.startswith("sample period: its median step is 1 s, the network was trained at")
+    assert input_coverage(model, current, inside, temp, np.full(n, 0.11)) == []  # jitter

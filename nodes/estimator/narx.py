@@ -325,14 +325,31 @@ COVERAGE_MARGIN = 0.05
 COVERAGE_WARN_FRACTION = 0.01
 
 
+#: a record's median step this many times the network's sample period (or 1/that) is warned of
+PERIOD_WARN_RATIO = 1.25
+
+
 def input_coverage(model: NarxModel, current_A, voltage_V, temperature_C, dt_s) -> list[str]:
     """What of a record (series of shape (n,)) lies outside the ranges the network was trained
     on (its scaling, widened by `COVERAGE_MARGIN` of each span): one line per input with more
     than `COVERAGE_WARN_FRACTION` of the samples outside, e.g. ``voltage_V: 12.0 % of the
     samples outside the trained 46.9…57.2 (35.0…58.1 here)``; empty when the record is
-    covered. There the network extrapolates and its estimates are not backed by training."""
+    covered. There the network extrapolates and its estimates are not backed by training.
+    A record whose median step is off the network's ``sample_period_s`` by more than
+    `PERIOD_WARN_RATIO` gets a line too: the delays and moving averages count samples, so they
+    span other times than in training."""
     xs = input_series(model.arch, current_A, voltage_V, temperature_C, dt_s)
     out = []
+    step = float(np.median(np.asarray(dt_s, dtype=np.float64))) if np.size(dt_s) else 0.0
+    trained = model.arch.sample_period_s
+    if step > 0 and not 1 / PERIOD_WARN_RATIO <= step / trained <= PERIOD_WARN_RATIO:
+        w = model.arch.average_window
+        memory = f"its delays and {w}-sample means" if w else "its delays"
+        out.append(
+            f"sample period: its median step is {step:.4g} s, the network was trained at "
+            f"{trained:.4g} s steps ({memory} span {step / trained:.3g}x the time here): its "
+            f"estimates do not hold; resample the record to {trained:.4g} s"
+        )
     for j, name in enumerate(model.arch.inputs):
         lo, hi = float(model.x_min[j]), float(model.x_max[j])
         pad = COVERAGE_MARGIN * (hi - lo)

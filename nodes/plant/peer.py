@@ -63,6 +63,11 @@ from nodes.transport import Transport, add_transport_args, open_transport
 from nodes.transport.base import RateLimited
 
 log = logging.getLogger(__name__)
+
+#: a lockstep run whose first this many samples are all lost (after every resend) is not being
+#: served (the estimator refuses it, or serves other rigs): the plant stops instead of trying
+#: every sample for ~17 s
+UNANSWERED_RUN_SAMPLES = 2
 _limited = RateLimited(log)
 
 
@@ -162,6 +167,7 @@ class RunSender:
         self, transport: Transport, run: Dataset, timer: ResendTimer | None = None
     ) -> None:
         self.run = run
+        self.transport_rig = transport.rig
         self.timer = timer or ResendTimer(MIN_RESEND_S.get(transport.name, 0.25), 1.0)
         self._resent_k = -1  # the last sample sent more than once (Karn's rule)
         self._pub = {s: transport.publisher(s) for s in ("reference", "measurement")}
@@ -266,6 +272,16 @@ class RunSender:
                     else:  # give up on this sample: count it lost and go on
                         self.stats.lost += 1
                         log.warning("no estimate for sample %d after %d sends", last, retries + 1)
+                        if (
+                            self.stats.lost >= UNANSWERED_RUN_SAMPLES
+                            and not np.isfinite(self.arrival_s[: self.sent]).any()
+                        ):  # not an outage: this run is not being served at all
+                            raise UserError(
+                                f"no estimate for any of the run's first {self.stats.lost} "
+                                f"samples after {retries + 1} sends each: the estimator on "
+                                f"rig {self.transport_rig!r} refuses the run (a model of the "
+                                "other level? see its log) or does not serve this rig; stopped"
+                            )
                         if self.sent == self.run.n:
                             break
                         self._send(self.sent)

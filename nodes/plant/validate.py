@@ -182,7 +182,17 @@ def run(args: argparse.Namespace) -> int:
     ds = read_data(args, "soc-hil validate-plant")
     from nodes.plant.pack import default_pack_params
 
-    res = validate_plant(ds, default_pack_params(thermal=args.thermal), ambient_C=args.ambient_C)
+    params = default_pack_params(thermal=args.thermal)
+    rest_A = (params.cell_capacity_Ah if ds.level == "cell" else params.capacity_Ah) / 20
+    if abs(float(ds.current_true_A[0])) > rest_A:  # the model starts at rest (module doc)
+        logging.getLogger(__name__).warning(
+            "%s starts under load (%.3g A at its first row, over C/20): the model starts "
+            "at rest there, so its first minutes read off (a file cut at a rest reads best; "
+            "--ambient-C gives the chamber's temperature)",
+            ds.name,
+            float(ds.current_true_A[0]),
+        )
+    res = validate_plant(ds, params, ambient_C=args.ambient_C)
     series = res.pop("series")
     if path is not None:
         try:
