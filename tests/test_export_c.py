@@ -191,6 +191,14 @@ def test_replay_errors_name_the_problem(programs, tmp_path):
     bad.write_text("time_s,current_A,voltage_V,temperature_C,soc\n" + gap)  # as the Python reader
     proc = subprocess.run([str(programs["layout2"]), "--replay", str(bad)], capture_output=True)
     assert proc.returncode == 2 and b"row 6: a gap of 8.5" in proc.stderr, proc.stderr
+    for extra, needle in (
+        (["--udp-port-base", "47100"], b"--udp-port-base is an option of the UDP peer"),
+        (["--replay", str(bad)], b"--replay given twice"),
+    ):
+        proc = subprocess.run(
+            [str(programs["layout2"]), "--replay", str(bad), *extra], capture_output=True
+        )
+        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
     for flag, value in (("--runs", "1.5"), ("--runs", "1e30"), ("--udp-port-base", "47100.9"),
                         ("--rig", "a/b")):  # fmt: skip
         proc = subprocess.run([str(programs["layout2"]), flag, value], capture_output=True)

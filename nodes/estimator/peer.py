@@ -433,7 +433,9 @@ class EstimatorService:
             state.last_payload
         )
         with self._lock:
-            soc = rehearse(current_A, voltage_V, temperature_C, state.sample_period_s)
+            period = state.sample_period_s
+            dt_s = measured_step_s(time_s + period, time_s, period)  # warmed too, as the step
+            soc = rehearse(current_A, voltage_V, temperature_C, dt_s)
             lo, hi = SOC_ESTIMATE_RANGE
             if math.isfinite(soc):
                 encode_fields(

@@ -696,6 +696,7 @@ static void usage(FILE *to)
 int main(int argc, char **argv)
 {
     const char *replay_path = NULL, *bench_path = NULL, *ready_file = NULL, *decode = NULL;
+    const char *peer_flag = NULL; /* the first option only the UDP peer uses */
     int do_bench = 0, base = 47100;
     long runs = 0, repeat = 20;
     double soc0 = NAN;
@@ -722,6 +723,11 @@ int main(int argc, char **argv)
             return 2;
         }
         k++;
+        if (!peer_flag && (!strcmp(a, "--runs") || !strncmp(a, "--udp-", 6)
+                           || !strcmp(a, "--ready-file") || !strcmp(a, "--rig")))
+            peer_flag = a;
+        if ((!strcmp(a, "--replay") && replay_path) || (!strcmp(a, "--decode") && decode))
+            die("%s given twice", a);
         if (!strcmp(a, "--replay")) replay_path = v;
         else if (!strcmp(a, "--decode")) decode = v;
         else if (!strcmp(a, "--transport")) { /* as soc-hil estimator's: only udp here */
@@ -758,6 +764,9 @@ int main(int argc, char **argv)
             return 2;
         }
     }
+    if (peer_flag && (decode || replay_path || do_bench))
+        die("%s is an option of the UDP peer: it does not go with --replay, --bench or --decode",
+            peer_flag);
     if (decode) return decode_lines(decode);
     if (replay_path) return replay(replay_path, soc0);
     if (do_bench) return bench(bench_path, repeat);
