@@ -218,6 +218,30 @@ def test_train_refuses_flags_of_another_method(extra, names, tmp_path, capsys):
     assert not (tmp_path / "m.json").exists()
 
 
+@pytest.mark.parametrize(
+    ("extra", "names"),
+    [
+        (["--replay", "5"], ["--replay", "measured cell-level files", "--synthetic"]),
+        (["--replay-checks", "1"], ["--replay-checks", "measured cell-level files"]),
+        (["--starts", "2"], ["--starts", "measured cell-level files"]),
+        (["--augment-rc"], ["--augment-rc", "measured cell-level files"]),
+        (["--loop-tau-s", "1.5"], ["--loop-tau-s 1.5", "two sample periods"]),
+    ],
+)
+def test_train_refuses_what_the_cell_path_would_ignore(extra, names, tmp_path, capsys):
+    argv = ["train", "--layout", "1", "--data", str(MEASURED), "--out", str(tmp_path / "m.json")]
+    fails([*argv, *extra], capsys, *names, one_line=True)
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_train_on_too_few_samples_is_one_line(tmp_path, capsys):
+    tiny = tmp_path / "tiny.csv"
+    tiny.write_text("\n".join(MEASURED.read_text().splitlines()[:20]) + "\n")
+    argv = ["train", "--layout", "1", "--data", str(tiny), "--out", str(tmp_path / "m.json")]
+    fails([*argv, "--synthetic", "0", "--no-progress"], capsys, "too little data", "19 samples")
+    assert not (tmp_path / "m.json").exists()
+
+
 def test_train_checks_out_before_training(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")

@@ -4,15 +4,19 @@ Reads a dataset CSV (``soc-hil datasets``), trains and writes a model artifact (
 without torch; see nodes/estimator/artifact.py). Deterministic for a given --seed.
 The shipped pack models are reproduced by:
 
-  soc-hil train --layout 1 --data data/train.csv --out nodes/estimator/models/layout1.json
-  soc-hil train --layout 2 --data data/train.csv --out nodes/estimator/models/layout2.json
+  soc-hil train --layout 1 --data data/train.csv --loop-tau-s 1000 --out layout1.json
+  soc-hil train --layout 2 --data data/train.csv --out layout2.json
+
+(bit for bit on the CPU kind they were trained on; elsewhere BLAS rounds otherwise and the
+weights differ: docs/estimators.md, "Reproducing the shipped models").
 
 Measured files of one cell (LG HG2 or generic measured CSV; several of them) train a cell-level
 model (training/measured.py: the structured method, the current dt-weighted, plus --synthetic
 replays of the files' currents through the identified cell model). The shipped cell models come
 from python -m training.lg_hg2 (leave-one-cycle-out selection, then this command).
 
-The artifact records the command that made it, with every option that shaped the model.
+The artifact records the command that made it, with every option that shaped the model and
+the data files by name: run it from their folder, adding --out FILE.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import math  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -234,7 +239,8 @@ def check_out(path: Path) -> None:
 
 def train_command(args: argparse.Namespace) -> str:
     """The ``soc-hil train`` command that reproduces the model: every option that shapes it
-    (defaults left out; --out, --no-progress and -v do not shape it)."""
+    (defaults left out; --out, --no-progress and -v do not shape it, so a rerun adds --out;
+    the data files by name, as run from their folder)."""
     names = " ".join(p.name for p in args.data)
     cmd = f"soc-hil train --layout {args.layout} --data {names} --seed {args.seed}"
     if args.synthetic is not None:
@@ -266,7 +272,27 @@ def train_command(args: argparse.Namespace) -> str:
     return cmd
 
 
+#: a trained model whose closed-loop max |error| on its own training data exceeds this is warned of
+POOR_FIT_MAPE = 0.05
+
+
+def _non_finite(d, where: str = "") -> str | None:
+    """The dotted key of the first non-finite number in nested dicts/lists ``d`` (None: none)."""
+    if isinstance(d, dict):
+        items = d.items()
+    elif isinstance(d, list | tuple):
+        items = enumerate(d)
+    else:
+        return where if isinstance(d, float) and not math.isfinite(d) else None
+    for k, v in items:
+        found = _non_finite(v, f"{where}.{k}" if where else str(k))
+        if found:
+            return found
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
     import torch
 
     from nodes.datainput import read_data
@@ -295,6 +321,33 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.synthetic is not None and not cell:
         raise UserError("bad --synthetic: it applies to measured cell-level files only")
+    if cell:  # the cell path replays the files' currents (--synthetic) and fits from one start
+        for flag, given in (
+            ("--replay", args.replay_copies is not None),
+            ("--replay-checks", args.replay_checks is not None),
+            ("--starts", args.starts != 1),
+            ("--augment-rc", args.augment_rc),
+        ):
+            if given:
+                raise UserError(
+                    f"{flag} does not go with measured cell-level files: it applies to a pack "
+                    "dataset (the cell path replays the files' currents with --synthetic)"
+                )
+    period_s = float(np.median(np.concatenate([np.diff(d.time_s) for d in dss])))
+    tau_s = args.loop_tau_s if args.loop_tau_s is not None else TrainConfig.loop_tau_s
+    if args.method == "structured" and tau_s < 2 * period_s:
+        raise UserError(
+            f"bad --loop-tau-s {tau_s:g}: shorter than two sample periods ({period_s:g} s): the "
+            "loop would overshoot at every step"
+        )
+    duration_s = sum(float(d.time_s[-1] - d.time_s[0]) for d in dss)
+    if args.method == "structured" and duration_s < tau_s:
+        log.warning(
+            "the training data span %.0f s, less than the loop time constant of %g s: the "
+            "network cannot learn what the loop passes from so little",
+            duration_s,
+            tau_s,
+        )
     ds = dss[0]
     arch = layout_architecture(args.layout, hidden=args.hidden, temperature=not args.no_temperature)
     overrides: dict = {
@@ -351,6 +404,17 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(exc)) from None
         fit = model.training["train_record_closed_loop"]
     seconds = time.perf_counter() - t0
+    if _non_finite(model.training):  # e.g. an empty test share of a tiny file: nothing to trust
+        raise UserError(
+            f"too little data to train on ({sum(d.n for d in dss)} samples): the fit's "
+            f"{_non_finite(model.training)} is not a number"
+        )
+    if fit["mape"] > POOR_FIT_MAPE:
+        log.warning(
+            "the model is poor on its own training data (closed-loop max |error| %.1f %%): "
+            "check the data and the options before using it",
+            100 * fit["mape"],
+        )
     model.training.pop("seconds", None)  # keeps the artifact byte-identical across runs
     model.training["command"] = train_command(args)
     save_model(model, args.out)

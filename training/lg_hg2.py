@@ -4,7 +4,7 @@ Data: Kollmeyer, P., Vidal, C., Naguib, M., Skells, M.: "LG 18650HG2 Li-ion Batt
 Example Deep Neural Network xEV SOC Estimator Script", Mendeley Data, doi:10.17632/cp3473x7xv.3,
 McMaster University.
 
-    python -m training.lg_hg2 select --data ../shared/data/lg_hg2     # LOCO, ~25 min a layout
+    python -m training.lg_hg2 select --data ../shared/data/lg_hg2     # LOCO, 30-50 min a layout
     python -m training.lg_hg2 train --data ../shared/data/lg_hg2      # the shipped models
     python -m training.lg_hg2 table --data ../shared/data/lg_hg2      # held-out results
 
