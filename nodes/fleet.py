@@ -370,8 +370,11 @@ def _open_session(cfg: FleetConfig):
         raise UserError(f"cannot open the zenoh session: {exc}") from None
 
 
-def _wait_ready(session, alive_key: str, publisher, wait_s: float, what: str) -> None:
-    """Wait for the estimator's liveliness token and a subscriber of `publisher`."""
+def _wait_ready(
+    session, alive_key: str, publisher, wait_s: float, what: str, stop: StopFlag
+) -> None:
+    """Wait for the estimator's liveliness token and a subscriber of `publisher`;
+    KeyboardInterrupt when `stop` is set meanwhile (Ctrl-C/SIGTERM)."""
     alive = threading.Event()
 
     def on_token(sample) -> None:
@@ -381,16 +384,22 @@ def _wait_ready(session, alive_key: str, publisher, wait_s: float, what: str) ->
             alive.set()
 
     sub = session.liveliness().declare_subscriber(alive_key, on_token, history=True)
+    deadline = time.monotonic() + wait_s
     try:
-        if not alive.wait(wait_s):
-            raise UserError(
-                f"no estimator alive on {alive_key} within {wait_s:g} s (start the estimator "
-                f"with a --rig matching {what}, check --connect)"
-            )
+        while not alive.wait(0.05):
+            if stop.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() > deadline:
+                raise UserError(
+                    f"no estimator alive on {alive_key} within {wait_s:g} s (start the "
+                    f"estimator with a --rig matching {what}, check --connect)"
+                )
     finally:
         sub.undeclare()
     deadline = time.monotonic() + wait_s
     while not publisher.matching_status.matching:
+        if stop.is_set():
+            raise KeyboardInterrupt
         if time.monotonic() > deadline:
             raise UserError(f"nobody subscribed to {what} within {wait_s:g} s")
         time.sleep(0.01)
@@ -493,6 +502,7 @@ def run_fleet(
                 pub,
                 cfg.wait_s,
                 batch_key(gw, "measurement_batch"),
+                stop,
             )
         else:
             head = len(ROOT) + 1
@@ -539,6 +549,7 @@ def run_fleet(
                 pubs[0],
                 cfg.wait_s,
                 key(fleet.names[0], "measurement"),
+                stop,
             )
         cpu0, wall0 = _cpu_s(), time.perf_counter()
         if on_phase is not None:
@@ -583,9 +594,14 @@ def _send_per_rig(
     fleet: Fleet, session, pubs, rec: _Record, stop: StopFlag, show, late_s: float
 ) -> float:
     """Run starts, then each rig's samples at its offset i/N of each period; returns t0 (the
-    due time of tick 0 [perf_counter s]). A tick due more than `late_s` ago is skipped."""
+    due time of tick 0 [perf_counter s]). A tick due more than `late_s` ago is skipped. Every
+    second, a rig whose sample of a second ago went unanswered gets its run start again, as a
+    plant re-announces its run: an estimator that restarted, or a shard that missed the start,
+    serves it from then on."""
+    starts = [encode(fleet.start(i)) for i in range(fleet.n)]
     for i in range(fleet.n):
-        session.put(key(fleet.names[i], "run"), encode(fleet.start(i)))
+        session.put(key(fleet.names[i], "run"), starts[i])
+    every = max(1, round(1.0 / fleet.period_s))  # ticks in a second
     pack = measurement_packer()
     n, period = fleet.n, fleet.period_s
     slot_s = period / n
@@ -600,6 +616,13 @@ def _send_per_rig(
         if clock() - tick > late_s:  # the client cannot keep up: skip, do not pile up
             rec.skipped += n
             continue
+        if k >= every and k % every == 0:
+            j = k - every
+            with rec.lock:
+                again = np.flatnonzero(np.isfinite(sent[:, j]) & np.isnan(rec.recv[:, j]))
+            for i in again.tolist():
+                session.put(key(fleet.names[i], "run"), starts[i])
+            rec.restarts += len(again)
         cur, vol, tem = (c.tolist() for c in fleet.tick(k))
         t_s = (k + 1) * period
         i = 0
@@ -711,7 +734,7 @@ def summarize(
         "duplicates": rec.duplicates,
         "unexpected": rec.unexpected,
         "dropped_by_estimator": rec.dropped if cfg.batched else None,
-        "starts_resent": rec.restarts if cfg.batched else None,
+        "starts_resent": rec.restarts,
         "rigs_all_answered": rigs_complete,
         "latency_ms": _ms(percentiles(latency_s[received])),
         # the run starts (the rigs' state created) and any backlog they leave are over
@@ -890,12 +913,21 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    summary = run_fleet(cfg, stop=StopFlag().install())
+    try:
+        summary = run_fleet(cfg, stop=StopFlag().install())
+    except KeyboardInterrupt:
+        print("soc-hil fleet: stopped before the fleet started", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(summary))
         print(readable(summary), file=sys.stderr)
     else:
         print(readable(summary))
+    if summary.get("stopped"):
+        print(
+            "soc-hil fleet: stopped by Ctrl-C/SIGTERM: its figures are of what ran", file=sys.stderr
+        )
+        return 130
     return 0
 
 

@@ -69,6 +69,16 @@ def test_an_end_with_fewer_samples_closes_the_run_as_stopped_at_what_was_sent():
     assert c.current.samples == 10 and c.current.aborted is None
 
 
+def test_a_run_cut_short_by_the_evaluators_stop_is_scored_on_what_came():
+    c = Collector()
+    _start(c, "r1", 0.0, samples=10)
+    for seq in range(3):
+        _est(c, seq, 1.0)
+    [st] = c.take_finished(1.5, stopping=True)
+    assert st.samples == 3 and np.isfinite(st["est_soc"]).all()
+    assert st.aborted == "the evaluator stopped during the run, at sample 3 of 10"
+
+
 def test_stale_or_out_of_range_early_samples_are_orphans():
     c = Collector()
     _est(c, 0, 0.0)

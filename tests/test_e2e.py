@@ -342,3 +342,33 @@ def test_a_lockstep_plant_stops_when_the_estimator_refuses_its_run(tmp_path):
     assert "no estimate for any of the run's first 2 samples" in plant.stderr
     assert "refuses the run" in plant.stderr and "Traceback" not in plant.stderr
     assert time.monotonic() - t0 < 30
+
+
+@pytest.mark.timeout(90)
+def test_a_lockstep_plant_gives_up_when_its_estimator_is_gone(data_dir, tmp_path):
+    from nodes.transport import free_udp_port_base
+
+    udp = ["--transport", "udp", "--udp-port-base", str(free_udp_port_base())]
+    verbose = [*CLI, "-v", "estimator"]  # logs the run's start
+    args = ["--model", "coulomb", "--no-state", *udp]
+    estimator = Peer("estimator", args, log_dir=tmp_path, program=verbose)
+    plant = None
+    try:
+        estimator.wait_ready()
+        plant = subprocess.Popen(
+            [*CLI, "plant", "--data", str(data_dir / "test_a.csv"), "--pace", "lockstep",
+             "--without-evaluator", "--wait-s", "3", "--no-progress", *udp],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        )  # fmt: skip
+        assert wait_until(lambda: "started" in estimator.log_path.read_text(), 30)
+        time.sleep(0.2)  # mid-run: 18,000 samples take over a second in lockstep
+        estimator.stop()
+        t0 = time.monotonic()
+        _, err = plant.communicate(timeout=60)
+    finally:
+        estimator.stop()
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+    assert plant.returncode == 2, err
+    assert "no estimate for 3 s (--wait-s)" in err and "is gone" in err, err
+    assert time.monotonic() - t0 < 20

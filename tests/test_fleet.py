@@ -248,9 +248,11 @@ def test_bad_bench_fleet_arguments_name_the_value(argv, message, capsys):
 
 @needs_fleet_estimator
 @pytest.mark.timeout(120)
-def test_a_gateway_announces_its_rigs_again_to_a_restarted_estimator(tmp_path):
-    """The estimator killed with -9 mid-run and started again: it knows none of the gateway's
-    rigs, drops their rows, and the gateway sends their run starts again: served from then on."""
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "per-rig"])
+def test_a_fleet_announces_its_rigs_again_to_a_restarted_estimator(tmp_path, batched):
+    """The estimator killed with -9 mid-run and started again: it knows none of the fleet's
+    rigs, drops their samples, and the fleet sends their run starts again: served from then on
+    (a gateway for the rows its answer left out, per-rig clients for unanswered samples)."""
     import threading
 
     ep = _endpoint()
@@ -259,7 +261,7 @@ def test_a_gateway_announces_its_rigs_again_to_a_restarted_estimator(tmp_path):
     first = Peer("estimator", args, log_dir=tmp_path / "first", program=verbose)
     first.wait_ready(60)
     result: dict = {}
-    cfg = FleetConfig(rigs=30, duration_s=14.0, seed=4, traces=2, batched=True, connect=(ep,))
+    cfg = FleetConfig(rigs=30, duration_s=14.0, seed=4, traces=2, batched=batched, connect=(ep,))
     client = threading.Thread(target=lambda: result.update(run_fleet(cfg, progress=None)))
     client.start()
     second = None
@@ -275,7 +277,9 @@ def test_a_gateway_announces_its_rigs_again_to_a_restarted_estimator(tmp_path):
             second.stop()
         first.stop()
     assert result["starts_resent"] >= 30, result
-    assert result["duplicates"] == 0 and result["dropped_by_estimator"] > 0, result
+    assert result["duplicates"] == 0, result
+    if batched:
+        assert result["dropped_by_estimator"] > 0, result
     log = second.log_path.read_text()
     stats = estimator_done_stats(log)
     assert stats["runs_started"] == 30, stats  # the rigs' starts, sent again

@@ -302,6 +302,21 @@ def test_a_peers_password_file_readable_by_others_is_warned_of(tmp_path, caplog)
         assert ("can be read by others" in caplog.text) is warned, caplog.text
 
 
+def test_a_private_key_readable_by_others_is_warned_of(secrets, tmp_path, caplog):
+    import shutil
+
+    from nodes.transport.security import secure_files
+
+    d = tmp_path / "s"
+    shutil.copytree(secrets, d)
+    for mode, warned in ((0o644, True), (0o600, False)):
+        (d / "plant-key.pem").chmod(mode)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            secure_files(d, "plant")
+        assert ("plant-key.pem can be read by others" in caplog.text) is warned, caplog.text
+
+
 def test_acl_monitor_attributes_drops_to_the_client_that_sent_them():
     m = AclMonitor()
     z = "0123abcd"

@@ -287,6 +287,22 @@ class Collector:
         """Runs that are complete: ended and every estimate in (or the grace time passed)."""
         with self._lock:
             cur = self.current
+            if stopping and cur is not None and cur.ended_s is None:
+                # cut short by this evaluator's stop: the run is scored up to what it had
+                have = (
+                    np.isfinite(cur["ref_arrival_s"])
+                    | np.isfinite(cur["time_s"])
+                    | np.isfinite(cur["est_soc"])
+                )
+                seen = np.flatnonzero(have)
+                n = int(seen[-1]) + 1 if seen.size else 0
+                cur.aborted = (
+                    f"the evaluator stopped during the run, at sample {n} of {cur.samples}"
+                )
+                log.warning("run %s aborted: %s", cur.run_id, cur.aborted)
+                cur.samples = n
+                cur.arrays = {k: a[:n] for k, a in cur.arrays.items()}
+                cur.ended_s = now_s
             if cur is not None and (
                 stopping
                 or (

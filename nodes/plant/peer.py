@@ -245,21 +245,31 @@ class RunSender:
     def answered(self, k: int) -> bool:
         return not math.isnan(self.arrival_s[k])
 
-    def send_lockstep(self, stop: StopFlag, retries: int, bar) -> None:
+    def send_lockstep(self, stop: StopFlag, retries: int, bar, give_up_s: float = math.inf) -> None:
         """Send every sample, each after the previous one's estimate. A sample whose estimate
         has not come within the resend timeout (:class:`ResendTimer`) is sent again, up to
-        `retries` times, then counted as lost."""
+        `retries` times, then counted as lost. No estimate at all for `give_up_s` (the
+        estimator gone for good) is a ``UserError``: the run stops there."""
         with self._lock:
             self.lockstep = True
             self._send(0)
             watched, since, attempts = 0, time.perf_counter(), 0
+            answer_s = since  # when the last estimate came (or the run began)
             while not stop.is_set():
                 last = self.sent - 1
                 if self.sent == self.run.n and self.answered(last):
                     break
                 now = time.perf_counter()
                 if last != watched or self.answered(last):
+                    if self.answered(watched):  # moved on by an answer, not by a sample lost
+                        answer_s = now
                     watched, since, attempts = last, self.sent_s[last], 0
+                elif now - answer_s > give_up_s:
+                    raise UserError(
+                        f"no estimate for {give_up_s:g} s (--wait-s) after sample "
+                        f"{self.sent} of {self.run.n}: the estimator on rig "
+                        f"{self.transport_rig!r} is gone; the run stops here"
+                    )
                 elif now - since >= self.timer.timeout(attempts):
                     attempts, since = attempts + 1, now
                     if attempts <= retries:
@@ -435,7 +445,7 @@ def publish_run(
     )
     try:
         if pace.lockstep:
-            sender.send_lockstep(stop, retries, bar)
+            sender.send_lockstep(stop, retries, bar, give_up_s=wait_s)
         else:
             sender.send_paced(pace, stop, bar)
         if stop.is_set():

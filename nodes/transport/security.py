@@ -74,6 +74,11 @@ def secure_files(directory: str | Path, role: str) -> SecureFiles:
                 f"<role>.pem and <role>-key.pem)"
             )
     _check_pem(files, directory)
+    if loose_permissions(files.key):  # as for --usrpwd-file: a warning, the owner decides
+        log.warning(
+            "%s can be read by others (chmod 600 %s): anyone who reads it is the %s", files.key,
+            files.key, role,
+        )  # fmt: skip
     return files
 
 
