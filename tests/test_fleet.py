@@ -284,3 +284,25 @@ def test_a_fleet_announces_its_rigs_again_to_a_restarted_estimator(tmp_path, bat
     stats = estimator_done_stats(log)
     assert stats["runs_started"] == 30, stats  # the rigs' starts, sent again
     assert stats["answered"] >= 30 * 20, stats  # at least 2 s of every rig served again
+
+
+@pytest.mark.timeout(60)
+def test_a_fleet_waiting_for_its_estimator_stops_on_sigterm(tmp_path):
+    import signal
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "nodes.cli", "fleet", "--rigs", "2", "--connect", _endpoint(),
+         "--wait-s", "40"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        time.sleep(4.0)  # it simulates its traces, then waits for an estimator that never comes
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "stopped before the fleet started" in err and "Traceback" not in err, err
+    assert time.monotonic() - t0 < 5.0
