@@ -56,3 +56,19 @@ def estimator_done_stats(log_text: str) -> dict:
     import json
 
     return json.loads(log_text.split("estimator done: ", 1)[1].split(" transport ", 1)[0])
+
+
+def sigterm_after(proc, delay_s: float, timeout_s: float = 20.0) -> tuple[str, float]:
+    """SIGTERM `proc` (a text-mode Popen) after `delay_s`: its stderr and the seconds it took
+    to exit after the signal (killed if it outlives `timeout_s`)."""
+    import signal
+
+    try:
+        time.sleep(delay_s)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=timeout_s)
+        return err, time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()

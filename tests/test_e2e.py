@@ -17,7 +17,7 @@ from nodes.dataset import load_csv
 from nodes.estimator import make_estimator, run_offline
 from nodes.evaluator.recorder import read_columns, verify_rrd
 from nodes.launcher import LocalRig, Peer
-from tests.helpers import wait_until
+from tests.helpers import sigterm_after, wait_until
 
 CLI = [sys.executable, "-m", "nodes.cli"]
 
@@ -305,15 +305,8 @@ def test_a_plant_waiting_for_its_peers_stops_on_sigterm(tmp_path):
          str(free_udp_port_base()), "--wait-s", "30"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    try:
-        time.sleep(3.0)
-        t0 = time.monotonic()
-        plant.send_signal(signal.SIGTERM)
-        _, err = plant.communicate(timeout=20)
-    finally:
-        if plant.poll() is None:
-            plant.kill()
-    assert time.monotonic() - t0 < 5.0
+    err, took_s = sigterm_after(plant, 3.0)
+    assert took_s < 5.0
     assert plant.returncode == 130, err
     assert "stopped before the run started" in err and "nobody subscribed" not in err, err
 

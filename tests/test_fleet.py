@@ -25,7 +25,7 @@ from nodes.fleet import (
 )
 from nodes.launcher import Peer
 from nodes.transport import free_tcp_ports
-from tests.helpers import estimator_done_stats
+from tests.helpers import estimator_done_stats, sigterm_after
 
 ZENOH = ["--transport", "zenoh", "--mode", "peer", "--no-multicast-scouting"]
 FLEET_ESTIMATOR = importlib.util.find_spec("nodes.estimator.fleet_peer") is not None and (
@@ -288,21 +288,13 @@ def test_a_fleet_announces_its_rigs_again_to_a_restarted_estimator(tmp_path, bat
 
 @pytest.mark.timeout(60)
 def test_a_fleet_waiting_for_its_estimator_stops_on_sigterm(tmp_path):
-    import signal
-
     proc = subprocess.Popen(
         [sys.executable, "-m", "nodes.cli", "fleet", "--rigs", "2", "--connect", _endpoint(),
          "--wait-s", "40"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
     )  # fmt: skip
-    try:
-        time.sleep(4.0)  # it simulates its traces, then waits for an estimator that never comes
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # it simulates its traces, then waits for an estimator that never comes
+    err, took_s = sigterm_after(proc, 4.0)
     assert proc.returncode == 130, err
     assert "stopped before the fleet started" in err and "Traceback" not in err, err
-    assert time.monotonic() - t0 < 5.0
+    assert took_s < 5.0

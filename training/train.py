@@ -264,7 +264,8 @@ def _lm_teacher(arch, z_all, t_all, sw_all, theta0, epochs, cfg: TrainConfig, rn
     lm = levenberg_marquardt(
         theta0, res_jac, res, val, LMConfig(epochs=epochs, progress=cfg.progress, desc=desc)
     )
-    test_mse = float(np.mean(((out(lm.theta, z_te) - t_te) * s_te) ** 2))
+    err_te = ((out(lm.theta, z_te) - t_te) * s_te) ** 2
+    test_mse = float(np.mean(err_te)) if err_te.size else math.nan  # NaN: no test share
     info = {
         "rows": int(t_all.size),
         "epochs": lm.epochs,
