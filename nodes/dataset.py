@@ -496,6 +496,12 @@ def _other_sign(sign: str) -> str:
     return CURRENT_SIGNS[1 - CURRENT_SIGNS.index(sign)]
 
 
+def discharged_Ah(time_s, current_A) -> np.ndarray:
+    """Charge discharged since the first row [Ah], shape (n,): row k's current over the step
+    that ends at it (positive current = discharge)."""
+    return np.concatenate([[0.0], np.cumsum(current_A[1:] * np.diff(time_s))]) / 3600.0
+
+
 def _check_sign(path: Path, time_s, current_A, soc, fix: str | None) -> None:
     """``ValueError`` when the reference SOC moves against the charge the current says flowed
     (it rises with the discharged charge): the current's sign is the other way round. Only a
@@ -504,7 +510,7 @@ def _check_sign(path: Path, time_s, current_A, soc, fix: str | None) -> None:
     fall = soc[0] - soc
     if not np.ptp(fall) > SIGN_CHECK_MIN_SOC_SPAN:
         return
-    charge = np.concatenate([[0.0], np.cumsum(current_A[1:] * np.diff(time_s))])
+    charge = discharged_Ah(time_s, current_A)
     agree = float(charge @ fall) / (float(np.linalg.norm(charge) * np.linalg.norm(fall)) or 1.0)
     if agree < -0.5:
         how = f"pass {fix}" if fix else "its format fixes the sign: the file is inconsistent"
@@ -526,8 +532,7 @@ def _load_lg_hg2(path: Path, header: list[str], body: str) -> Dataset:
     t, v, i, temp, soc = (raw[q][1] for q in keys)
     t = t - t[0]  # time since the first row, as for a generic file (a cut file starts late)
     current = -i  # the files count discharge as negative
-    names = {"current": raw["current"][0], "voltage": raw["voltage"][0]}
-    names["temperature"] = raw["temperature"][0]
+    names = {q: raw[q][0] for q in ("current", "voltage", "temperature")}
     _check_physical(path, names, current, v, temp)
     soc = np.clip(soc, 0.0, 1.0)
     _check_sign(path, t, current, soc, None)

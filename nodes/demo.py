@@ -72,6 +72,11 @@ class _term_as_interrupt:
             self._previous = None
 
 
+def _plant_entry(layout: str, dataset: str, stats_path: Path, **extra) -> dict:
+    """summary.json's ``plant`` entry of one run: its plant's ``--stats-json``, named."""
+    return {"layout": layout, "dataset": dataset, **json.loads(stats_path.read_text()), **extra}
+
+
 def find_dataset(data_dir: Path, name: str) -> Path:
     """``data_dir/NAME.csv``, else the one ``NAME*.csv`` anywhere below ``data_dir`` (measured
     files such as ``drive_cycles/25degC/551_US06_processed.csv``); the first path if neither."""
@@ -341,9 +346,8 @@ def run(args: argparse.Namespace) -> int:
                         except KeyboardInterrupt:  # the plant ends its run first
                             plant.stop()
                             if stats_path.is_file():  # what it sent before it stopped
-                                entry = json.loads(stats_path.read_text())
                                 plant_stats.append(
-                                    {"layout": layout, "dataset": name, **entry, "stopped": True}
+                                    _plant_entry(layout, name, stats_path, stopped=True)
                                 )
                             raise
                         finally:
@@ -352,13 +356,7 @@ def run(args: argparse.Namespace) -> int:
                             tail = plant.tail()  # the plant's own error went to the terminal
                             where = f"; see {plant.log_path}:\n{tail}" if tail else " (above)"
                             raise UserError(f"plant failed ({rc}) on {layout}/{name}{where}")
-                        plant_stats.append(
-                            {
-                                "layout": layout,
-                                "dataset": name,
-                                **json.loads(stats_path.read_text()),
-                            }
-                        )
+                        plant_stats.append(_plant_entry(layout, name, stats_path))
                 finally:
                     estimator.stop()
             rc = evaluator.wait(timeout_s=120)

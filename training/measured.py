@@ -30,7 +30,7 @@ import time
 import numpy as np
 import torch
 
-from nodes.dataset import Dataset, sample_dt_s
+from nodes.dataset import Dataset, discharged_Ah, sample_dt_s
 from nodes.estimator.narx import NarxArchitecture, NarxModel, input_series, scale
 from nodes.metrics import soc_metrics
 from training.train import (
@@ -109,7 +109,7 @@ def reference_capacity_Ah(datasets: list[Dataset]) -> float:
     origin of the reference's fall against the cumulative measured charge, over all files."""
     num = den = 0.0
     for d in datasets:
-        charge_Ah = np.concatenate([[0.0], np.cumsum(d.current_A[1:] * np.diff(d.time_s))]) / 3600
+        charge_Ah = discharged_Ah(d.time_s, d.current_A)
         fall = d.soc[0] - d.soc
         num += float(charge_Ah @ charge_Ah)
         den += float(charge_Ah @ fall)

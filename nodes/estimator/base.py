@@ -76,6 +76,12 @@ def measured_step_s(time_s: float, last_time_s: float | None, period_s: float) -
     return dt if 0.0 < dt <= MAX_STEP_FACTOR * period_s else math.nan
 
 
+def hold_jumps(dt_s: np.ndarray, period_s) -> np.ndarray:
+    """``dt_s`` (shape (n,)) with NaN where :func:`measured_step_s` holds: a step that is not
+    positive or longer than ``MAX_STEP_FACTOR`` × ``period_s`` (a scalar or shape (n,))."""
+    return np.where((dt_s > 0.0) & (dt_s <= MAX_STEP_FACTOR * period_s), dt_s, np.nan)
+
+
 def run_offline(
     est: Estimator, current_A, voltage_V, temperature_C, time_s, initial_soc
 ) -> np.ndarray:
@@ -91,8 +97,7 @@ def run_offline(
     v = np.asarray(voltage_V, dtype=np.float64).reshape(-1)
     temp = np.asarray(temperature_C, dtype=np.float64).reshape(-1)
     dt = sample_dt_s(time_s)
-    jump = ~((dt[1:] > 0.0) & (dt[1:] <= MAX_STEP_FACTOR * dt[0]))
-    dt[1:][jump] = math.nan
+    dt[1:] = hold_jumps(dt[1:], dt[0])
     n = dt.size
     for name, arr in (("current_A", i), ("voltage_V", v), ("temperature_C", temp)):
         if arr.size != n:

@@ -28,8 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from codec.messages import SOC_ESTIMATE_RANGE, RunControl
-from nodes.dataset import MAX_STEP_FACTOR
-from nodes.estimator.base import check_initial_soc, measured_step_s
+from nodes.estimator.base import check_initial_soc, hold_jumps, measured_step_s
 
 log = logging.getLogger(__name__)
 
@@ -656,9 +655,8 @@ class GatewayRuns:
                 continue
             g = s[rows]
             dt = np.where(self.has_last[g], time_s[rows] - self.last_time_s[g], self.period_s[g])
-            jump = ~((dt > 0.0) & (dt <= MAX_STEP_FACTOR * self.period_s[g]))
-            dt[jump] = np.nan  # held, as measured_step_s says
-            counters.time_jumps += int(jump.sum())
+            dt = hold_jumps(dt, self.period_s[g])
+            counters.time_jumps += int(np.isnan(dt).sum())
             out = self._stepper_of(level).step(
                 self.step_slot[g], current_A[rows], voltage_V[rows], temperature_C[rows], dt
             )

@@ -144,6 +144,14 @@ class RunState:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
 
+    def cut(self, samples: int, reason: str) -> None:
+        """The run ends at `samples` (its later seqs were never sent or never came): aborted,
+        scored on those."""
+        self.aborted = reason
+        log.warning("run %s aborted: %s", self.run_id, reason)
+        self.samples = samples
+        self.arrays = {k: a[:samples] for k, a in self.arrays.items()}
+
 
 class Collector:
     """Pure bookkeeping of the evaluator (no network): decoded messages in, runs out.
@@ -204,10 +212,8 @@ class Collector:
                 # its plant was stopped: the run is what it sent (0: a client that fills in
                 # nothing on an end, the run as announced)
                 if 0 < msg.samples < cur.samples:
-                    cur.aborted = f"its plant stopped after {msg.samples} of {cur.samples} samples"
-                    log.warning("run %s aborted: %s", cur.run_id, cur.aborted)
-                    cur.samples = msg.samples
-                    cur.arrays = {k: a[: msg.samples] for k, a in cur.arrays.items()}
+                    reason = f"its plant stopped after {msg.samples} of {cur.samples} samples"
+                    cur.cut(msg.samples, reason)
 
     def plant_alive(self, alive: bool, now_s: float) -> None:
         """The plant's liveliness token came (True) or went (False)."""
@@ -296,12 +302,7 @@ class Collector:
                 )
                 seen = np.flatnonzero(have)
                 n = int(seen[-1]) + 1 if seen.size else 0
-                cur.aborted = (
-                    f"the evaluator stopped during the run, at sample {n} of {cur.samples}"
-                )
-                log.warning("run %s aborted: %s", cur.run_id, cur.aborted)
-                cur.samples = n
-                cur.arrays = {k: a[:n] for k, a in cur.arrays.items()}
+                cur.cut(n, f"the evaluator stopped during the run, at sample {n} of {cur.samples}")
                 cur.ended_s = now_s
             if cur is not None and (
                 stopping
