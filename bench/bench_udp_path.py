@@ -128,15 +128,22 @@ def main(argv: list[str] | None = None) -> int:
     raw_port = free_udp_port_base()
     raw = ctx.Process(target=_echo_server, args=(raw_port, raw_ready, stop), daemon=True)
     raw.start()
+    spin_ready = ctx.Event()
+    spin_port = free_udp_port_base()
+    ctx.Process(target=_echo_server, args=(spin_port, spin_ready, stop, True), daemon=True).start()
+    spin_echo = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spin_echo.connect((LOOPBACK, spin_port))
+    spin_echo.settimeout(1.0)
     echoes = {
         name: _EchoClient(ctx, with_codec, stop, free_udp_port_base())
         for name, with_codec in (("transport", False), ("codec", True))
     }
     peers, pings = [], {}
     variants = [(m, m, []) for m in args.models]
+    variants += [(f"{m}-nospin", m, ["--no-spin"]) for m in args.models]
     if not args.no_cold:
         variants += [(f"{m}-cold", m, ["--no-rehearsal"]) for m in args.models]
-    alone = {name for name, _, extra in variants if extra} | set(programs)
+    alone = {name for name, _, extra in variants if extra} | set(programs) | {"raw-spin"}
     try:
         for name, model, extra in variants:
             base = free_udp_port_base()
@@ -155,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             pings[name] = base
         for peer in peers:
             peer.wait_ready()
-        for ev in (raw_ready, *(e.ready for e in echoes.values())):
+        for ev in (raw_ready, spin_ready, *(e.ready for e in echoes.values())):
             if not ev.wait(30):
                 print("an echo process did not start", file=sys.stderr)
                 return 1
@@ -164,8 +171,19 @@ def main(argv: list[str] | None = None) -> int:
             u.start_run("path")
         first = next(iter(udp.values()))
         stages = [("raw", first.ping_echo)]
+
+        def ping_spin() -> float:
+            t0 = time.perf_counter()
+            spin_echo.send(rows.payload(0))
+            try:
+                spin_echo.recv(2048)
+            except TimeoutError:
+                return float("nan")
+            return (time.perf_counter() - t0) * 1e6
+
         stages += [(name, lambda e=e: e.ping(rows.payload(0))) for name, e in echoes.items()]
         stages += [(m, u.ping_estimator) for m, u in udp.items()]
+        stages.append(("raw-spin", ping_spin))
         rtt: dict[str, list[float]] = {name: [] for name, _ in stages}
         slot_s = 0.1 / len(stages)
         print(

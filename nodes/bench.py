@@ -18,10 +18,12 @@ The rig benchmark also measures the estimator against its floor with one client 
 (Zenoh: one session timing each estimate on its receiving thread; UDP: blocking sockets), the
 peers interleaved to cancel the machine's drift: the minimal peer of the same protocol
 (bench/minimal_peer.py) and the estimator over Zenoh, back to back (alternating blocks of 250)
-and at 10 Hz; the raw Python UDP ping-pong and the estimator over UDP at 10 Hz (every 100 ms one
-sample to each of the four, 25 ms apart). Targets (`ratios` in the JSON): the estimator's p50
-<= 1.2 x the floor's (Zenoh back to back and 10 Hz; UDP 10 Hz), p99 <= 2 x, and the Zenoh
-lockstep of plant + estimator >= 0.8 / (the minimal peer's mean back-to-back round trip).
+and at 10 Hz; the raw Python UDP ping-pong and the estimator over UDP at 10 Hz, and the same
+pair like for like (the ping-pong waiting awake for each datagram as the estimator does, the
+estimator with --no-spin), every 100 ms one sample to each of the six, 1/60 s apart. Targets
+(`ratios` in the JSON): the estimator's p50 <= 1.2 x the floor's (Zenoh back to back and
+10 Hz; UDP 10 Hz), p99 <= 2 x, and the Zenoh lockstep of plant + estimator >= 0.8 / (the
+minimal peer's mean back-to-back round trip).
 
 ``soc-hil bench fleet`` plays fleets of 100, 300, 1,000 and 3,000 rigs at 10 Hz (soc-hil fleet)
 against the estimator (--rig 'fleet-*') and the minimal peer in turn, and 10,000 rigs through
@@ -42,6 +44,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import select
 import signal
 import socket
 import sys
@@ -66,17 +69,45 @@ from nodes.transport import free_udp_port_base, udp_loopback_args
 log = logging.getLogger(__name__)
 
 
-def _echo_server(port: int, ready, stop) -> None:
+def _echo_server(port: int, ready, stop, spin: bool = False) -> None:
+    """The raw ping-pong's echo: a blocking socket. `spin`: waiting as the UDP estimator does
+    (asleep until 1.5 ms before the next datagram is expected, then awake until it comes or
+    1 ms past that: the same `Rehearsal` schedule, with nothing to rehearse)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", port))
-        sock.settimeout(0.2)
         ready.set()
+        if not spin:
+            sock.settimeout(0.2)
+            while not stop.is_set():
+                try:
+                    data, addr = sock.recvfrom(2048)
+                except TimeoutError:
+                    continue
+                sock.sendto(data, addr)
+            return
+        from nodes.transport.base import RateLimited, Rehearsal, StreamCounters
+
+        schedule = Rehearsal("echo", lambda: None, StreamCounters(), RateLimited(log), spin=True)
+        sock.setblocking(False)
+        poller = select.poll()
+        poller.register(sock, select.POLLIN)
         while not stop.is_set():
-            try:
+            if schedule.spin_until_s:
+                events = poller.poll(0)
+                while not events and time.monotonic() < schedule.spin_until_s:
+                    events = poller.poll(0)
+                schedule.spin_until_s = 0.0
+            else:
+                due = schedule.due_s
+                timeout_ms = 200.0 if due is None else max(0.0, (due - time.monotonic()) * 1e3)
+                events = poller.poll(timeout_ms)
+                if not events and schedule.due_s is not None:
+                    schedule.run()
+                    continue
+            if events:
                 data, addr = sock.recvfrom(2048)
-            except TimeoutError:
-                continue
-            sock.sendto(data, addr)
+                sock.sendto(data, addr)
+                schedule.arrived(time.monotonic())
 
 
 def raw_udp_baseline(samples: int, period_s: float) -> dict:
@@ -431,8 +462,9 @@ def measure_same_client(
 ) -> dict:
     """The minimal peer (bench/minimal_peer.py) and the estimator measured by the same client,
     interleaved: Zenoh back to back in alternating blocks, then every 100 ms one sample to each
-    of the four peers in turn (Zenoh minimal, Zenoh estimator, raw UDP ping-pong, UDP
-    estimator; 25 ms apart, so each peer sees 10 Hz)."""
+    of six peers in turn (Zenoh minimal, Zenoh estimator, raw UDP ping-pong, UDP estimator, the
+    raw ping-pong waiting awake as the UDP estimator does, the UDP estimator with --no-spin;
+    1/60 s apart, so each peer sees 10 Hz)."""
     from nodes.fleet import MINIMAL_PEER
     from nodes.transport import free_tcp_ports
 
@@ -441,7 +473,7 @@ def measure_same_client(
     ports = free_tcp_ports(["minimal", "estimator"])
     ep = {role: f"tcp/127.0.0.1:{port}" for role, port in ports.items()}
     rig_min, rig_est = "bench-minimal", "bench-estimator"
-    udp_base = free_udp_port_base()
+    udp_base, udp_nospin_base = free_udp_port_base(), free_udp_port_base()
     zenoh_args = ["--transport", "zenoh", "--mode", "peer", "--no-multicast-scouting"]
     est_args = ["--model", model, "--no-state", *LOW_LATENCY]
     peers = [
@@ -457,21 +489,31 @@ def measure_same_client(
             log_dir=logs,
         ),
         Peer("estimator", [*est_args, *udp_loopback_args(udp_base)], log_dir=logs),
+        Peer(
+            "estimator",
+            [*est_args, "--no-spin", *udp_loopback_args(udp_nospin_base)],
+            log_dir=logs,
+        ),
     ]
     ctx = mp.get_context("spawn")
-    ready, stop = ctx.Event(), ctx.Event()
-    echo_port = free_udp_port_base()
+    ready, spin_ready, stop = ctx.Event(), ctx.Event(), ctx.Event()
+    echo_port, spin_port = free_udp_port_base(), free_udp_port_base()
     echo = ctx.Process(target=_echo_server, args=(echo_port, ready, stop), daemon=True)
     echo.start()
-    zping = uping = None
+    spin_echo = ctx.Process(
+        target=_echo_server, args=(spin_port, spin_ready, stop, True), daemon=True
+    )
+    spin_echo.start()
+    zping = uping = uping_spin = None
     rows = _Rows(data)
     try:
         for peer in peers:
             peer.wait_ready()
-        if not ready.wait(30):
+        if not (ready.wait(30) and spin_ready.wait(30)):
             raise UserError("raw UDP echo process did not start")
         zping = ZenohPing([ep["minimal"], ep["estimator"]], [rig_min, rig_est], rows)
         uping = UdpPing(udp_base, echo_port, rows)
+        uping_spin = UdpPing(udp_nospin_base, spin_port, rows)
         b2b: dict[str, list[float]] = {
             "minimal": [],
             "estimator": [],
@@ -498,18 +540,24 @@ def measure_same_client(
         )
         zping.start_runs("10hz")
         uping.start_run("10hz")
+        uping_spin.start_run("10hz")
         start = {rig: len(zping.rtt_us[rig]) for rig in (rig_min, rig_est)}
-        udp: dict[str, list[float]] = {"raw_udp": [], "udp_estimator": []}
+        udp_pings = {
+            "raw_udp": uping.ping_echo,
+            "udp_estimator": uping.ping_estimator,
+            "raw_udp_spin": uping_spin.ping_echo,
+            "udp_estimator_nospin": uping_spin.ping_estimator,
+        }
+        udp: dict[str, list[float]] = {k: [] for k in udp_pings}
+        slots = (rig_min, rig_est, *udp_pings)
         t0 = time.perf_counter() + 0.1
         for k in range(ratio_samples):
-            for slot, what in enumerate((rig_min, rig_est, "raw_udp", "udp_estimator")):
-                delay = t0 + k * 0.1 + slot * 0.025 - time.perf_counter()
+            for slot, what in enumerate(slots):
+                delay = t0 + k * 0.1 + slot * 0.1 / len(slots) - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-                if what == "raw_udp":
-                    udp["raw_udp"].append(uping.ping_echo())
-                elif what == "udp_estimator":
-                    udp["udp_estimator"].append(uping.ping_estimator())
+                if what in udp_pings:
+                    udp[what].append(udp_pings[what]())
                 else:
                     zping.send(what)
         time.sleep(0.2)
@@ -521,10 +569,12 @@ def measure_same_client(
     finally:
         if zping is not None:
             zping.close()
-        if uping is not None:
-            uping.close()
+        for ping in (uping, uping_spin):
+            if ping is not None:
+                ping.close()
         stop.set()
         echo.join(5)
+        spin_echo.join(5)
         for peer in peers:
             peer.stop()
     return {
@@ -533,7 +583,7 @@ def measure_same_client(
         "zenoh_b2b_us": {k: _rtt_stats(b2b[k]) for k in ("minimal", "estimator")},
         "zenoh_10hz_us": {k: _rtt_stats(realtime[k]) for k in ("minimal", "estimator")},
         "udp_b2b_us": {k: _rtt_stats(b2b[k]) for k in ("raw_udp", "udp_estimator")},
-        "udp_10hz_us": {k: _rtt_stats(realtime[k]) for k in ("raw_udp", "udp_estimator")},
+        "udp_10hz_us": {k: _rtt_stats(realtime[k]) for k in udp_pings},
         "answered": {k: int(np.isfinite(v).sum()) for k, v in realtime.items()},
     }
 
@@ -560,6 +610,14 @@ def same_client_ratios(same: dict, zenoh_lockstep_per_s: float | None) -> dict:
         ),
         "udp_10hz_p99_vs_raw_udp": ratio(
             "udp_10hz_us", "udp_estimator", "raw_udp", "p99", RATIO_P99
+        ),
+        # like for like: the floor waiting awake as the estimator does, and the estimator
+        # sleeping as the floor does
+        "udp_10hz_p50_vs_raw_udp_spin": ratio(
+            "udp_10hz_us", "udp_estimator", "raw_udp_spin", "p50", RATIO_P50
+        ),
+        "udp_10hz_nospin_p50_vs_raw_udp": ratio(
+            "udp_10hz_us", "udp_estimator_nospin", "raw_udp", "p50", RATIO_P50
         ),
     }
     mean_us = same["zenoh_b2b_us"]["minimal"]["mean"]

@@ -298,6 +298,66 @@ def test_rehearsal_schedule():
     assert r.due_s is None
     r.arrived(30.0)  # too slow to predict
     assert r.due_s is None
+    assert r.spin_until_s == 0.0  # no spin unless asked for
+
+
+def test_rehearsal_schedule_with_spin():
+    from nodes.transport.base import (
+        SPIN_AFTER_S,
+        RateLimited,
+        Rehearsal,
+        StreamCounters,
+    )
+
+    r = Rehearsal(
+        "measurement", lambda: None, StreamCounters(), RateLimited(logging.getLogger()), spin=True
+    )
+    r.arrived(10.0)
+    r.run()  # nothing due: no spin either
+    assert r.spin_until_s == 0.0
+    r.arrived(10.1)
+    r.run()  # awake from the rehearsal until SPIN_AFTER_S past the expected sample
+    assert r.spin_until_s == pytest.approx(10.2 + SPIN_AFTER_S)
+    r.arrived(10.2)
+    assert r.spin_until_s == 0.0
+
+
+def test_spin_waits_awake_and_falls_back_to_sleep_for_a_late_datagram(udp_transports):
+    """With `spin`, periodic datagrams are all delivered (and a run message sent while the
+    receiver spins too); the time awake is bounded per sample; a late datagram ends a spin
+    without it (counted) and is delivered when it comes."""
+    from nodes.transport.base import REHEARSAL_LEAD_S, SPIN_AFTER_S
+
+    estimator = udp_transports("estimator")
+    arrivals: list[int] = []
+    runs: list[bytes] = []
+    decoder = Decoder(Measurement)
+    estimator.subscribe("run", runs.append)
+    estimator.subscribe(
+        "measurement",
+        lambda p: arrivals.append(decoder.decode(p).seq),
+        rehearse=lambda: None,
+        spin=True,
+    )
+    m, r = estimator.bound_address("measurement"), estimator.bound_address("run")
+    period_s, n = 0.04, 20
+    t0 = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        send_raw(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)), m)
+        if k == n // 2:  # just before the next one is due: the receiver is awake by then
+            time.sleep(period_s - 0.0008)
+            send_raw(encode(RunControl(0, "start", "r", "test_a", 3, 0.1, 0.9)), r)
+            t0 += period_s  # the next datagram one period late
+    assert wait_until(lambda: len(arrivals) == n and len(runs) == 1)
+    assert arrivals == list(range(n))
+    c = estimator.counters("measurement")
+    assert c.rehearsals >= (n - 2) // 2
+    assert 0 < c.spun_us <= c.rehearsals * (REHEARSAL_LEAD_S + SPIN_AFTER_S + 0.005) * 1e6
+    time.sleep(2 * period_s)  # a datagram two periods late: the spin gives up first
+    send_raw(encode(Measurement(n, n * 0.1, 1.0, 48.0, 25.0)), m)
+    assert wait_until(lambda: len(arrivals) == n + 1)
+    assert c.spin_misses >= 1
 
 
 def test_rehearsal_runs_between_periodic_datagrams_and_may_fail(udp_transports, caplog):
@@ -349,10 +409,12 @@ def test_a_rehearsal_keeps_the_run_stream_first(udp_transports):
     got: list[object] = []
     during, go = threading.Event(), threading.Event()
     calls = [0]
+    delivered = [0]  # what had been delivered when the rehearsal began
 
     def rehearse() -> None:
         calls[0] += 1
         if calls[0] == 2:
+            delivered[0] = len(got)
             during.set()
             go.wait(2.0)
 
@@ -373,4 +435,6 @@ def test_a_rehearsal_keeps_the_run_stream_first(udp_transports):
     time.sleep(0.05)  # both queued in their sockets while the rehearsal runs
     go.set()
     assert wait_until(lambda: 99 in got)
-    assert got[-2:] == ["run", 99], got
+    # a periodic sample sent as the rehearsal began is queued with them: after the run too
+    after = got[delivered[0] :]
+    assert after[0] == "run" and after[-1] == 99 and "run" not in after[1:], got

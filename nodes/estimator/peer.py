@@ -479,6 +479,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="do not rehearse the step shortly before each sample is due (UDP; the rehearsal "
         "keeps the caches warm at 10 Hz and changes no state: docs/transports.md)",
     )
+    parser.add_argument(
+        "--no-spin",
+        action="store_true",
+        help="after the rehearsal, sleep until the sample comes instead of waiting awake for "
+        "it (UDP; the wait costs at most 2.5 ms of CPU a sample and saves the wake-up)",
+    )
     fleet = parser.add_argument_group(
         "fleet (--rig PATTERN: every matching rig and gateway; see docs/fleet.md)"
     )
@@ -516,9 +522,11 @@ def serve(
     runs: int = 0,
     ready_file: str | None = None,
     rehearse: bool = True,
+    spin: bool = True,
 ) -> None:
     """Subscribe and answer until `stop` is set (or `runs` runs have ended); `rehearse`: run
-    `EstimatorService.rehearse` shortly before each sample is due."""
+    `EstimatorService.rehearse` shortly before each sample is due; `spin` (with it): then wait
+    for the sample awake (the transport's `spin`)."""
     rig = transport.rig
     estimates = transport.publisher("estimate")
 
@@ -545,6 +553,7 @@ def serve(
         on_measurement,
         inline=True,
         rehearse=(lambda: service.rehearse(rig)) if rehearse else None,
+        spin=spin,
     )
     transport.watch_alive(on_alive)
     transport.declare_alive("estimator")
@@ -664,6 +673,7 @@ def _serve_one(args: argparse.Namespace, service: EstimatorService, stop: StopFl
             args.runs,
             args.ready_file,
             rehearse=not args.no_rehearsal,
+            spin=not args.no_spin,
         )
         stats = {
             rig: {

@@ -32,6 +32,8 @@ class StreamCounters:
     probes: int = 0  #: UDP: subscriber probes answered (see `wait_for_subscribers`)
     bad_tag: int = 0  #: UDP with a key: datagrams with a missing or wrong HMAC tag, dropped
     rehearsals: int = 0  #: rehearsals of the callback before a sample was due (`Rehearsal`)
+    spun_us: int = 0  #: UDP with spin: time spent waiting awake for samples after rehearsals
+    spin_misses: int = 0  #: UDP with spin: waits that ended with no sample (it came late)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -63,6 +65,7 @@ class Transport(Protocol):
         latest_only: bool = False,
         inline: bool = False,
         rehearse: Callable[[], None] | None = None,
+        spin: bool = False,
     ) -> None: ...
 
     def wait_for_subscribers(self, stream: str, timeout_s: float, every: bool = True) -> bool: ...
@@ -190,6 +193,11 @@ REHEARSAL_LEAD_S = 0.0015
 REHEARSAL_MIN_PERIOD_S = 0.01
 #: nor slower than this: the next sample's time is not predictable [s]
 REHEARSAL_MAX_PERIOD_S = 10.0
+#: after a rehearsal the receiver spins (polls without sleeping) until the sample comes, at
+#: most this long past its expected time [s]; waking a sleeping thread (and an idle CPU) costs
+#: a round trip ~100-200 us here (docs/benchmarks.md). Per sample the spin lasts at most
+#: REHEARSAL_LEAD_S + SPIN_AFTER_S: 2.5 % of a core at 10 Hz, none back to back.
+SPIN_AFTER_S = 0.001
 
 
 class Rehearsal:
@@ -200,6 +208,8 @@ class Rehearsal:
     rehearsal is due `REHEARSAL_LEAD_S` before that, once per sample. A stream outside
     `REHEARSAL_MIN_PERIOD_S`..`REHEARSAL_MAX_PERIOD_S` is not rehearsed. A failing rehearsal
     is logged (rate-limited) and never raises out; each one run is counted (`rehearsals`).
+    With `spin`, the receiver then waits for the sample without sleeping until `spin_until_s`
+    (`SPIN_AFTER_S` past its expected time).
     """
 
     def __init__(
@@ -208,19 +218,24 @@ class Rehearsal:
         rehearse: Callable[[], None],
         counters: StreamCounters,
         limiter: RateLimited,
+        spin: bool = False,
     ) -> None:
         self.stream = stream
         self._rehearse = rehearse
         self._counters = counters
         self._limiter = limiter
+        self._spin = spin
         self._last_s: float | None = None
         self._period_s: float | None = None
         self.due_s: float | None = None  #: monotonic time of the next rehearsal; None: none due
+        #: monotonic time until which the receiver spins for the sample; 0: no spin
+        self.spin_until_s = 0.0
 
     def arrived(self, now_s: float) -> None:
         """A sample of the stream was handled at `now_s` (monotonic)."""
         last, self._last_s = self._last_s, now_s
         self.due_s = None
+        self.spin_until_s = 0.0
         if last is None:
             return
         interval = now_s - last
@@ -234,7 +249,9 @@ class Rehearsal:
             self.due_s = now_s + period - REHEARSAL_LEAD_S
 
     def run(self) -> None:
-        """Rehearse now (the due time is consumed)."""
+        """Rehearse now (the due time is consumed); with `spin`, spin until the sample."""
+        if self._spin and self.due_s is not None:
+            self.spin_until_s = self.due_s + REHEARSAL_LEAD_S + SPIN_AFTER_S
         self.due_s = None
         self._counters.rehearsals += 1
         try:

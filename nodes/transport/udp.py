@@ -290,10 +290,26 @@ class _ReceiverLoop:
         by_fd: dict[int, _Entry] = {}
         rehearsed: list[_Entry] = []
         while True:
-            dues = [e.rehearsal.due_s for e in rehearsed if e.rehearsal.due_s is not None]
-            # poll's timeout is whole milliseconds, rounded up: it wakes at most 1 ms late
-            timeout_ms = max(0.0, (min(dues) - time.monotonic()) * 1e3) if dues else None
-            events = poller.poll(timeout_ms)
+            spin_until = max((e.rehearsal.spin_until_s for e in rehearsed), default=0.0)
+            if spin_until:  # a sample is due: wait for it awake
+                start = time.monotonic()
+                events = poller.poll(0)
+                while not events and time.monotonic() < spin_until:
+                    events = poller.poll(0)
+                spun_us = int((time.monotonic() - start) * 1e6)
+                for entry in rehearsed:
+                    if entry.rehearsal.spin_until_s:
+                        entry.rehearsal.spin_until_s = 0.0
+                        counters = entry.delivery.counters
+                        counters.spun_us += spun_us
+                        counters.spin_misses += not events
+                if not events:  # it did not come in time: sleep again
+                    continue
+            else:
+                dues = [e.rehearsal.due_s for e in rehearsed if e.rehearsal.due_s is not None]
+                # poll's timeout is whole milliseconds, rounded up: it wakes at most 1 ms late
+                timeout_ms = max(0.0, (min(dues) - time.monotonic()) * 1e3) if dues else None
+                events = poller.poll(timeout_ms)
             if not events:  # a rehearsal is due, and no datagram came first
                 now = time.monotonic()
                 for entry in rehearsed:
@@ -506,6 +522,7 @@ class UdpTransport:
         latest_only: bool = False,
         inline: bool = False,
         rehearse: Callable[[], None] | None = None,
+        spin: bool = False,
     ) -> None:
         """Bind `stream`'s local address and call `callback(payload)` for each accepted datagram
         (`latest_only`: only the newest one whenever the callback is free). One subscription
@@ -514,7 +531,9 @@ class UdpTransport:
         (`inline` changes nothing: the receiver thread always calls the callback directly.)
         `rehearse()`: run by the receiver thread shortly before the stream's next datagram is
         expected (`Rehearsal`), so that the callback then runs on warm caches; it must change
-        nothing."""
+        nothing. `spin` (with `rehearse`): after the rehearsal, wait for the datagram awake
+        (polling, no sleep) until `SPIN_AFTER_S` past its expected time, so that no wake-up
+        delays it."""
         check_stream(stream)
         with self._lock:
             self._check_open()
@@ -532,7 +551,7 @@ class UdpTransport:
             rehearsal = (
                 None
                 if rehearse is None
-                else Rehearsal(stream, rehearse, self._counters[stream], self._limiter)
+                else Rehearsal(stream, rehearse, self._counters[stream], self._limiter, spin)
             )
             entry = self._receivers[stream] = _Entry(
                 stream, sock, peers, delivery, slot, self._tagger, rehearsal

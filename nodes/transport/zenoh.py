@@ -287,6 +287,7 @@ class ZenohTransport:
         latest_only: bool = False,
         inline: bool = False,
         rehearse: Callable[[], None] | None = None,
+        spin: bool = False,
     ) -> None:
         """Call `callback(payload)` for every sample of `stream` (or, `latest_only`, for the
         newest one whenever the callback is free).
@@ -296,8 +297,9 @@ class ZenohTransport:
         publisher is delivered on another stream (keep those callbacks short); `inline` runs any
         stream's there (no thread hand-off per sample: the estimator's measurements). Callbacks
         never raise out: ValueError counts as `rejected`, other exceptions as `errors` (both
-        logged, rate-limited). `rehearse` is not used: Zenoh's network thread, which runs an
-        inline callback, cannot be woken ahead of a sample (the UDP transport rehearses)."""
+        logged, rate-limited). `rehearse` and `spin` are not used: Zenoh's network thread, which
+        runs an inline callback, cannot be woken ahead of a sample (the UDP transport
+        rehearses)."""
         delivery = Delivery(stream, callback, self.counters(stream), self._limiter)
         if latest_only:
             slot = LatestSlot(delivery, name=f"zenoh-latest-{stream}")
