@@ -147,6 +147,22 @@ def test_paced_udp_run_with_rehearsals_is_identical_to_simulation(
     assert est_t.counters("measurement").rehearsals > run.n // 2
 
 
+@pytest.mark.timeout(60)
+def test_paced_zenoh_run_with_rehearsals_is_identical_to_simulation(
+    zenoh_transports, dataset_dir, tmp_path
+):
+    """Over Zenoh the rehearsals run on a thread of their own, beside the network thread that
+    answers: the estimates are still bit for bit the simulation's."""
+    est_t, eval_t, plant_t = zenoh_transports(3)
+    run = run_from_csv(dataset_dir / "test_a.csv", limit=120)
+    peers = Peers(est_t, eval_t, plant_t, tmp_path, model="layout2")
+    stats = peers.plant(run, pace="5x")
+    summary = peers.finish()
+    assert stats["answered"] == run.n
+    check_lossless(summary, run, model="layout2", resent=stats["resent"])
+    assert est_t.counters("measurement").rehearsals > run.n // 2
+
+
 class SlowSteps:
     """An estimator that sleeps `delay_s` in the step calls numbered in `slow` (from 0)."""
 

@@ -324,3 +324,41 @@ def test_close_from_a_callback_then_exit(rig, stream):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "closed in 0.0"
+
+
+def test_rehearsal_runs_on_its_own_thread_between_periodic_samples(zenoh_pair):
+    """Zenoh's network thread cannot be woken ahead of a sample, so a rehearsal runs on a
+    thread of its own: before the samples of a periodic stream (none in a burst), never
+    outside the gap before a sample, and the transport closes with it waiting."""
+    a, b = zenoh_pair
+    arrivals: list[float] = []
+    rehearsals: list[tuple[float, str]] = []
+
+    def rehearse() -> None:
+        rehearsals.append((time.monotonic(), threading.current_thread().name))
+
+    b.subscribe(
+        "measurement", lambda p: arrivals.append(time.monotonic()), inline=True, rehearse=rehearse
+    )
+    assert a.wait_for_subscribers("measurement", 10)
+    pub = a.publisher("measurement")
+    period_s, n = 0.04, 15
+    t0 = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))
+        pub.put(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)))
+    assert wait_until(lambda: len(arrivals) == n)
+    time.sleep(0.01)
+    c = b.counters("measurement")
+    assert c.rehearsals == len(rehearsals) >= (n - 2) // 2, (rehearsals, arrivals)
+    for t, thread in rehearsals:
+        assert thread == "zenoh-rehearsal-measurement"
+        after = [x for x in arrivals if x > t]
+        assert len([x for x in arrivals if x <= t]) >= 2
+        assert not after or after[0] - t < period_s / 2
+    count = c.rehearsals
+    for k in range(n, n + 200):  # a burst: nothing to rehearse
+        pub.put(encode(Measurement(k, k * 0.1, 1.0, 48.0, 25.0)))
+    assert wait_until(lambda: len(arrivals) == n + 200)
+    time.sleep(0.1)
+    assert c.rehearsals <= count + 1

@@ -253,6 +253,10 @@ class Rehearsal:
         if self._spin and self.due_s is not None:
             self.spin_until_s = self.due_s + REHEARSAL_LEAD_S + SPIN_AFTER_S
         self.due_s = None
+        self.run_now()
+
+    def run_now(self) -> None:
+        """The guarded, counted call of the rehearsal (no schedule change)."""
         self._counters.rehearsals += 1
         try:
             self._rehearse()
@@ -260,6 +264,49 @@ class Rehearsal:
             self._limiter.warning(
                 f"{self.stream}:rehearsal", "%s: rehearsal failed", self.stream, exc_info=True
             )
+
+
+class RehearsalThread:
+    """Runs a `Rehearsal` on a thread of its own, for transports whose callbacks run on a
+    thread that cannot be woken ahead of a sample (Zenoh's network thread). `arrived` is called
+    by that thread after each sample; the rehearsal then runs when due, serialised with the
+    callback by the callback's own lock (the estimator service's)."""
+
+    def __init__(self, rehearsal: Rehearsal, name: str) -> None:
+        self.rehearsal = rehearsal
+        self._cond = threading.Condition()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def arrived(self, now_s: float) -> None:
+        with self._cond:
+            idle = self.rehearsal.due_s is None
+            self.rehearsal.arrived(now_s)
+            # only a thread with nothing due needs waking: one that waits for an old due time
+            # finds the new one when it wakes; back to back nothing is due, and nobody is woken
+            if idle and self.rehearsal.due_s is not None:
+                self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                if self._stopped:
+                    return
+                due = self.rehearsal.due_s
+                delay = 1.0 if due is None else due - time.monotonic()
+                if delay > 0:
+                    self._cond.wait(delay)  # a sample may come first and move the due time
+                    continue
+                self.rehearsal.due_s = None  # taken: a sample arriving now sets the next one
+            self.rehearsal.run_now()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        if self._thread is not threading.current_thread():
+            self._thread.join(5.0)
 
 
 class LatestSlot:

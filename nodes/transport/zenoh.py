@@ -22,6 +22,7 @@ import json
 import logging
 import re
 import threading
+import time
 import weakref
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -49,6 +50,8 @@ from nodes.transport.base import (
     Delivery,
     LatestSlot,
     RateLimited,
+    Rehearsal,
+    RehearsalThread,
     StreamCounters,
     check_payload,
     check_stream,
@@ -297,9 +300,10 @@ class ZenohTransport:
         publisher is delivered on another stream (keep those callbacks short); `inline` runs any
         stream's there (no thread hand-off per sample: the estimator's measurements). Callbacks
         never raise out: ValueError counts as `rejected`, other exceptions as `errors` (both
-        logged, rate-limited). `rehearse` and `spin` are not used: Zenoh's network thread, which
-        runs an inline callback, cannot be woken ahead of a sample (the UDP transport
-        rehearses)."""
+        logged, rate-limited). `rehearse()`: run on a thread of its own (`RehearsalThread`)
+        shortly before the stream's next sample is expected, as over UDP (Zenoh's network
+        thread, which runs an inline callback, cannot be woken ahead of a sample); it must
+        change nothing. `spin` is not used (the wake-up is Zenoh's)."""
         delivery = Delivery(stream, callback, self.counters(stream), self._limiter)
         if latest_only:
             slot = LatestSlot(delivery, name=f"zenoh-latest-{stream}")
@@ -311,6 +315,12 @@ class ZenohTransport:
             handler = zenoh.handlers.Callback(on_sample, indirect=False)
         else:
             inline = inline or stream in CONTROL_STREAMS
+            ahead = None
+            if rehearse is not None:
+                ahead = RehearsalThread(
+                    Rehearsal(stream, rehearse, self.counters(stream), self._limiter),
+                    f"zenoh-rehearsal-{stream}",
+                )
 
             def on_sample(sample: zenoh.Sample) -> None:
                 if inline:
@@ -321,16 +331,22 @@ class ZenohTransport:
                         _network_thread.active = False
                 else:
                     delivery(sample.payload.to_bytes())
+                if ahead is not None:  # after the answer went out
+                    ahead.arrived(time.monotonic())
 
             # The control stream runs on the network thread, so a run's start is handled before
             # the link delivers the next sample (measurement 0); data streams each get their own
             # Zenoh callback thread (in order within the stream, never holding up the network).
             handler = zenoh.handlers.Callback(on_sample, indirect=not inline)
         with self._lock:
+            if self._closed and ahead is not None:
+                ahead.stop()
             self._check_open()
             self._deliveries.append(delivery)
             if latest_only:
                 self._slots.append(slot)
+            elif ahead is not None:
+                self._slots.append(ahead)  # stopped with the slots at close
             self._entities.append(self.session.declare_subscriber(self.key(stream), handler))
 
     # --- a fleet: every rig matching the pattern ---------------------------------------------
