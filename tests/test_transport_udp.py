@@ -320,6 +320,10 @@ def test_rehearsal_schedule_with_spin():
     assert r.spin_until_s == pytest.approx(10.2 + SPIN_AFTER_S)
     r.arrived(10.2)
     assert r.spin_until_s == 0.0
+    r.arrived(10.22)  # 50 Hz: rehearsed, not waited for awake (it would cost > 5 % of a core)
+    r.arrived(10.24)
+    r.run()
+    assert r.spin_until_s == 0.0 and r.due_s is None
 
 
 def test_spin_waits_awake_and_falls_back_to_sleep_for_a_late_datagram(udp_transports):
@@ -340,7 +344,7 @@ def test_spin_waits_awake_and_falls_back_to_sleep_for_a_late_datagram(udp_transp
         spin=True,
     )
     m, r = estimator.bound_address("measurement"), estimator.bound_address("run")
-    period_s, n = 0.04, 20
+    period_s, n = 0.06, 20
     t0 = time.monotonic()
     for k in range(n):
         time.sleep(max(0.0, t0 + k * period_s - time.monotonic()))

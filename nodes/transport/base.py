@@ -198,6 +198,9 @@ REHEARSAL_MAX_PERIOD_S = 10.0
 #: a round trip ~100-200 us here (docs/benchmarks.md). Per sample the spin lasts at most
 #: REHEARSAL_LEAD_S + SPIN_AFTER_S: 2.5 % of a core at 10 Hz, none back to back.
 SPIN_AFTER_S = 0.001
+#: streams faster than this period are rehearsed but not waited for awake [s]: the spin would
+#: take more than 5 % of a core
+SPIN_MIN_PERIOD_S = 0.05
 
 
 class Rehearsal:
@@ -209,7 +212,7 @@ class Rehearsal:
     `REHEARSAL_MIN_PERIOD_S`..`REHEARSAL_MAX_PERIOD_S` is not rehearsed. A failing rehearsal
     is logged (rate-limited) and never raises out; each one run is counted (`rehearsals`).
     With `spin`, the receiver then waits for the sample without sleeping until `spin_until_s`
-    (`SPIN_AFTER_S` past its expected time).
+    (`SPIN_AFTER_S` past its expected time), on streams of `SPIN_MIN_PERIOD_S` or slower.
     """
 
     def __init__(
@@ -250,7 +253,8 @@ class Rehearsal:
 
     def run(self) -> None:
         """Rehearse now (the due time is consumed); with `spin`, spin until the sample."""
-        if self._spin and self.due_s is not None:
+        period = self._period_s
+        if self._spin and self.due_s is not None and period and period >= SPIN_MIN_PERIOD_S:
             self.spin_until_s = self.due_s + REHEARSAL_LEAD_S + SPIN_AFTER_S
         self.due_s = None
         self.run_now()
