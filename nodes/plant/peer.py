@@ -381,7 +381,9 @@ def publish_run(
         run,
         ResendTimer(MIN_RESEND_S.get(transport.name, 0.25), lockstep_timeout_s),
     )
-    transport.subscribe("estimate", sender.on_estimate)
+    # on Zenoh's network thread: in lockstep the callback sends the next sample, and a hop to
+    # a callback thread per sample cost ~3 % of the lockstep rate (docs/benchmarks.md)
+    transport.subscribe("estimate", sender.on_estimate, inline=True)
     transport.declare_alive("plant")
     # A UDP probe waits for an answer from every configured listener of a stream, the
     # evaluator's included; without an evaluator, from one listener of the measurements (the
