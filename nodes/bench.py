@@ -86,6 +86,7 @@ def _echo_server(port: int, ready, stop, spin: bool = False) -> None:
                 sock.sendto(data, addr)
             return
         from nodes.transport.base import RateLimited, Rehearsal, StreamCounters
+        from nodes.transport.udp import poll_awake
 
         schedule = Rehearsal("echo", lambda: None, StreamCounters(), RateLimited(log), spin=True)
         sock.setblocking(False)
@@ -93,9 +94,7 @@ def _echo_server(port: int, ready, stop, spin: bool = False) -> None:
         poller.register(sock, select.POLLIN)
         while not stop.is_set():
             if schedule.spin_until_s:
-                events = poller.poll(0)
-                while not events and time.monotonic() < schedule.spin_until_s:
-                    events = poller.poll(0)
+                events = poll_awake(poller, schedule.spin_until_s)
                 schedule.spin_until_s = 0.0
             else:
                 due = schedule.due_s

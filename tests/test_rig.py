@@ -132,28 +132,18 @@ def test_paced_run_counts_no_late_estimates_at_50x(zenoh_transports, dataset_dir
 
 
 @pytest.mark.timeout(60)
-def test_paced_udp_run_with_rehearsals_is_identical_to_simulation(
-    udp_transports, dataset_dir, tmp_path
+@pytest.mark.parametrize("transport", ["udp", "zenoh"])
+def test_paced_run_with_rehearsals_is_identical_to_simulation(
+    transport, request, dataset_dir, tmp_path
 ):
-    """At 5x real time (20 ms a sample) the estimator rehearses its step before the samples;
-    the estimates are still bit for bit the simulation's."""
-    est_t, eval_t, plant_t = (udp_transports(r) for r in ("estimator", "evaluator", "plant"))
-    run = run_from_csv(dataset_dir / "test_a.csv", limit=120)
-    peers = Peers(est_t, eval_t, plant_t, tmp_path, model="layout2")
-    stats = peers.plant(run, pace="5x")
-    summary = peers.finish()
-    assert stats["answered"] == run.n
-    check_lossless(summary, run, model="layout2", resent=stats["resent"])
-    assert est_t.counters("measurement").rehearsals > run.n // 2
-
-
-@pytest.mark.timeout(60)
-def test_paced_zenoh_run_with_rehearsals_is_identical_to_simulation(
-    zenoh_transports, dataset_dir, tmp_path
-):
-    """Over Zenoh the rehearsals run on a thread of their own, beside the network thread that
-    answers: the estimates are still bit for bit the simulation's."""
-    est_t, eval_t, plant_t = zenoh_transports(3)
+    """At 5x real time (20 ms a sample) the estimator rehearses its step before the samples
+    (over UDP on its receiver thread, over Zenoh on a thread of its own beside the network
+    thread that answers); the estimates are still bit for bit the simulation's."""
+    if transport == "udp":
+        make = request.getfixturevalue("udp_transports")
+        est_t, eval_t, plant_t = (make(r) for r in ("estimator", "evaluator", "plant"))
+    else:
+        est_t, eval_t, plant_t = request.getfixturevalue("zenoh_transports")(3)
     run = run_from_csv(dataset_dir / "test_a.csv", limit=120)
     peers = Peers(est_t, eval_t, plant_t, tmp_path, model="layout2")
     stats = peers.plant(run, pace="5x")

@@ -262,6 +262,15 @@ class _Entry:
         self.priority = _PRIORITY.get(stream, 1)
 
 
+def poll_awake(poller: select.poll, until_s: float) -> list[tuple[int, int]]:
+    """`poller`'s events, polled without sleeping until some come or `until_s` (monotonic)
+    passes (then none): a datagram is read with no wake-up of the thread."""
+    events = poller.poll(0)
+    while not events and time.monotonic() < until_s:
+        events = poller.poll(0)
+    return events
+
+
 class _ReceiverLoop:
     """One thread that serves every listened socket of a transport: callbacks run in the order
     datagrams are read, across streams (one thread per socket could not keep that order).
@@ -293,9 +302,7 @@ class _ReceiverLoop:
             spin_until = max((e.rehearsal.spin_until_s for e in rehearsed), default=0.0)
             if spin_until:  # a sample is due: wait for it awake
                 start = time.monotonic()
-                events = poller.poll(0)
-                while not events and time.monotonic() < spin_until:
-                    events = poller.poll(0)
+                events = poll_awake(poller, spin_until)
                 spun_us = int((time.monotonic() - start) * 1e6)
                 for entry in rehearsed:
                     if entry.rehearsal.spin_until_s:
