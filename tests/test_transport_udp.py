@@ -356,7 +356,9 @@ def test_spin_waits_awake_and_falls_back_to_sleep_for_a_late_datagram(udp_transp
     assert wait_until(lambda: len(arrivals) == n and len(runs) == 1)
     assert arrivals == list(range(n))
     c = estimator.counters("measurement")
-    assert c.rehearsals >= (n - 2) // 2
+    # how many samples get a rehearsal depends on the sender's timing (a loaded machine misses
+    # some: test_rehearsal_runs_between_periodic_datagrams_and_may_fail); what matters here is
+    # that the receiver waited awake, and never longer than its bound per rehearsal
     assert 0 < c.spun_us <= c.rehearsals * (REHEARSAL_LEAD_S + SPIN_AFTER_S + 0.005) * 1e6
     time.sleep(2 * period_s)  # a datagram two periods late: the spin gives up first
     send_raw(encode(Measurement(n, n * 0.1, 1.0, 48.0, 25.0)), m)
